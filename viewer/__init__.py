@@ -1,0 +1,1 @@
+"""The viser browser application and the `fluorokin` command line."""
