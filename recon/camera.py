@@ -22,7 +22,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-__all__ = ["Distortion", "Camera", "jointtrack_camera", "JOINTTRACK_TO_OPENCV"]
+__all__ = ["Distortion", "Camera", "jointtrack_camera", "jointtrack_principal_point_mm", "rebase_to_first_camera", "JOINTTRACK_TO_OPENCV"]
 
 #: JointTrack source frame (y up, beam along -z) -> OpenCV camera frame (y down, z forward).
 JOINTTRACK_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -292,3 +292,21 @@ def jointtrack_principal_point_mm(camera: Camera) -> tuple[float, float]:
         raise ValueError(f"camera {camera.name!r} has no pixel pitch: it cannot be written as JT_INTCALIB")
     pitch = camera.pixel_pitch_mm
     return (camera.cx - (camera.width / 2.0 - 0.5)) * pitch, ((camera.height / 2.0 - 0.5) - camera.cy) * pitch
+
+
+def rebase_to_first_camera(cameras) -> list[Camera]:
+    """Make camera 1's own frame the world frame (poses are model -> camera 1).
+
+    Each camera's ``world_to_camera`` becomes ``T_i @ inv(T_1)``; camera 1's becomes identity
+    (up to the fixed JointTrack axis flip, which is kept: a JointTrack camera's world is its
+    native y-up frame).
+    """
+    cameras = list(cameras)
+    if not cameras:
+        return []
+    first = cameras[0]
+    native = JOINTTRACK_TO_OPENCV if np.allclose(first.world_to_camera, JOINTTRACK_TO_OPENCV) else np.eye(4)
+    # world_new -> camera1 must equal `native`; so world_new = inv(native) @ T_1 @ world_old.
+    world_old_to_new = np.linalg.inv(native) @ first.world_to_camera
+    new_to_old = np.linalg.inv(world_old_to_new)
+    return [cam.with_world_to_camera(cam.world_to_camera @ new_to_old) for cam in cameras]
