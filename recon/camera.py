@@ -255,6 +255,23 @@ class Camera:
         uv = self.distort_pixels(np.stack([uu, vv], axis=-1))
         return uv[..., 0].astype(np.float32), uv[..., 1].astype(np.float32)
 
+    def distortion_maps(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(map_x, map_y)`` float32 images for ``cv2.remap``: the ideal pixel behind each observed pixel.
+
+        ``cv2.remap(ideal, map_x, map_y, ...)`` turns an image rendered with the pinhole model
+        into the image this (distorted) camera observes. Computed once and cached on the
+        camera (it is immutable); the arrays are read-only.
+        """
+        cached = self.__dict__.get("_distortion_maps")
+        if cached is None:
+            vv, uu = np.mgrid[0 : self.height, 0 : self.width].astype(float)
+            uv = self.undistort_pixels(np.stack([uu, vv], axis=-1))
+            cached = (uv[..., 0].astype(np.float32), uv[..., 1].astype(np.float32))
+            for a in cached:
+                a.setflags(write=False)
+            self.__dict__["_distortion_maps"] = cached
+        return cached
+
 
 def jointtrack_camera(
     principal_distance_mm: float,
