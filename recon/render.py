@@ -233,10 +233,10 @@ def _mesh_arrays(mesh: SurfaceMesh):
     (v0, v1, f0, f1)`` with ``f1 = -1`` for boundary edges. The mesh is immutable, so the
     cache lives in its ``__dict__`` (as ``functools.cached_property`` does).
     """
+    if not isinstance(mesh, SurfaceMesh):
+        raise TypeError(f"expected a recon.SurfaceMesh, got {type(mesh).__name__}")
     cached = mesh.__dict__.get(_MESH_CACHE_KEY)
     if cached is None:
-        if not isinstance(mesh, SurfaceMesh):
-            raise TypeError(f"expected a recon.SurfaceMesh, got {type(mesh).__name__}")
         planes = _face_planes(mesh.vertices, mesh.faces)
         edge_table = np.ascontiguousarray(np.concatenate([mesh.edges, mesh.edge_faces], axis=1), dtype=np.int32)
         for a in (planes, edge_table):
@@ -455,16 +455,27 @@ def _edge_setup(xp, yp, xq, yq, scale):
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def _span_limit(a, e_row, lo, hi):
-    """Narrow [lo, hi] to the integers i with ``a * i + e_row >= 0``."""
+def _span_limit(a, inv_a, e_row, lo, hi):
+    """Narrow [lo, hi] to the integers i with ``a * i + e_row >= 0`` (exact).
+
+    The crossing is estimated in floating point (``inv_a = 1 / a``, one division per
+    triangle instead of an int64 division per row) and then corrected with exact integer
+    tests; the estimate is within a pixel because |crossing| < 2**22 px.
+    """
     if a > 0:
-        # i >= ceil(-e_row / a)
-        start = -(e_row // a)
+        start = np.int64(math.ceil(-e_row * inv_a))
+        while a * start + e_row < 0:
+            start += 1
+        while a * (start - 1) + e_row >= 0:
+            start -= 1
         if start > lo:
             lo = start
     elif a < 0:
-        # i <= floor(e_row / -a)
-        stop = e_row // (-a)
+        stop = np.int64(math.floor(-e_row * inv_a))
+        while a * stop + e_row < 0:
+            stop -= 1
+        while a * (stop + 1) + e_row >= 0:
+            stop += 1
         if stop < hi:
             hi = stop
     elif e_row < 0:
@@ -527,6 +538,9 @@ def _raster_kernel(vertices, faces, m, fx, fy, cx, cy, skew, width, height, mode
         a0, b0, c0, s0 = _edge_setup(xb, yb, xc, yc, scale)
         a1, b1, c1, s1 = _edge_setup(xc, yc, xa, ya, scale)
         a2, b2, c2, s2 = _edge_setup(xa, ya, xb, yb, scale)
+        ia0 = 1.0 / a0 if a0 != 0 else 0.0
+        ia1 = 1.0 / a1 if a1 != 0 else 0.0
+        ia2 = 1.0 / a2 if a2 != 0 else 0.0
         inv_area = 1.0 / float(area)
         wa, wb, wc = 1.0 / za, 1.0 / zb, 1.0 / zc
         dw = (a0 * wa + a1 * wb + a2 * wc) * inv_area  # d(1/z) per pixel step along a row
@@ -535,9 +549,9 @@ def _raster_kernel(vertices, faces, m, fx, fy, cx, cy, skew, width, height, mode
             r1 = b1 * j + c1
             r2 = b2 * j + c2
             lo, hi = i0, i1
-            lo, hi = _span_limit(a0, r0 - s0, lo, hi)
-            lo, hi = _span_limit(a1, r1 - s1, lo, hi)
-            lo, hi = _span_limit(a2, r2 - s2, lo, hi)
+            lo, hi = _span_limit(a0, ia0, r0 - s0, lo, hi)
+            lo, hi = _span_limit(a1, ia1, r1 - s1, lo, hi)
+            lo, hi = _span_limit(a2, ia2, r2 - s2, lo, hi)
             if lo > hi:
                 continue
             if mode == 0:
@@ -564,11 +578,12 @@ def _finish_thickness(acc, fx, fy, cx, cy, skew):
     """Signed z sums -> path lengths (float32): times the ray length per unit z, clipped at 0."""
     height, width = acc.shape
     out = np.zeros((height, width), dtype=np.float32)
+    inv_fx = 1.0 / fx
     for j in range(height):
         yn = (j - cy) / fy
-        for i in range(width):
-            s = acc[j, i]
-            if s > 0:
-                xn = (i - cx - skew * yn) / fx
-                out[j, i] = s * math.sqrt(xn * xn + yn * yn + 1.0)
+        x0 = (-cx - skew * yn) * inv_fx
+        q = yn * yn + 1.0
+        for i in range(width):  # branch-free so that it vectorises
+            xn = x0 + i * inv_fx
+            out[j, i] = max(acc[j, i], 0.0) * math.sqrt(xn * xn + q)
     return out
