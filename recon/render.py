@@ -67,7 +67,6 @@ __all__ = ["Contour", "occluding_contour", "silhouette_mask", "depth_image", "th
 Z_NEAR_MM = 1e-3
 #: Projected vertices are snapped to 1 / 2**SUBPIXEL_BITS px.
 SUBPIXEL_BITS = 8
-_SUBPIXEL = 1 << SUBPIXEL_BITS
 #: Vertices projecting further than this from the image origin (px) are not rasterised
 #: (keeps the int64 edge functions exact).
 _MAX_PIXEL = float(1 << 21)

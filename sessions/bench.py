@@ -21,6 +21,8 @@ from recon.camera import Camera
 from recon.mesh import SurfaceMesh
 from recon.pose import Pose
 
+from .atomic import atomic_write_text
+
 __all__ = ["RENDER_TARGETS_MS", "synthetic_femur", "bench_render", "format_table", "write_report"]
 
 #: Median targets (ms) for a 10k-face femur at 640x480 on a 2-core machine. The depth image
@@ -219,10 +221,5 @@ def format_table(report: dict) -> str:
 
 
 def write_report(report: dict, path) -> Path:
-    """Write the report as indented JSON; returns the path."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(report, indent=2) + "\n")
-    os.replace(tmp, path)
-    return path
+    """Write the report as indented JSON (atomically); returns the path."""
+    return atomic_write_text(Path(path), json.dumps(report, indent=2) + "\n")
