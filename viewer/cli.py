@@ -234,6 +234,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs", type=int, default=20)
     p.add_argument("--out", help="JSON report path (default: bench-WHAT.json)")
     p.set_defaults(func=cmd_bench)
+    from sessions.session_cli import add_session_parser
+    add_session_parser(sub)
     return parser
 
 
