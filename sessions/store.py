@@ -1162,15 +1162,12 @@ def parse_frame_ranges(text: str, n_frames: int | None = None) -> list[int]:
         if not part:
             continue
         try:
-            if "-" in part:
-                a, b = (int(x) for x in part.split("-", 1))
-                if b < a:
-                    raise StudyError(f"frames {text!r}: range {part!r} runs backwards")
-                out.extend(range(a, b + 1))
-            else:
-                out.append(int(part))
+            a, b = (int(x) for x in part.split("-", 1)) if "-" in part else (int(part), int(part))
         except ValueError:
             raise StudyError(f"frames {text!r}: {part!r} is not a frame number or a range like 0-10") from None
+        if b < a:
+            raise StudyError(f"frames {text!r}: range {part!r} runs backwards")
+        out.extend(range(a, b + 1))
     if not out:
         raise StudyError(f"frames {text!r}: no frames given")
     bad = [f for f in out if f < 0 or (n_frames is not None and f >= n_frames)]
