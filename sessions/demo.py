@@ -23,6 +23,19 @@ DEMO_SUBJECT = 0
 _DEMO_BONES = ("femur", "tibia")
 
 
+def _build_session(synth_dir: Path, session_dir: Path) -> Path:
+    """The demo's study store, built by :func:`sessions.imports.create_study_from_folder` (truth kept)."""
+    import shutil
+
+    from .imports import create_study_from_folder
+
+    if (session_dir / "study.sqlite").is_file():  # the previous demo's study
+        shutil.rmtree(session_dir)
+    with create_study_from_folder(synth_dir, session_dir, user="demo"):
+        pass
+    return session_dir
+
+
 def run_terminal_demo(out_dir: Path, frames: int = 12, echo=print) -> int:
     from recon.camera import rebase_to_first_camera
     from recon.features import edge_distance_map, gaussian_canny, sample_map
@@ -53,6 +66,8 @@ def run_terminal_demo(out_dir: Path, frames: int = 12, echo=print) -> int:
     truth = json.loads((study / "truth.json").read_text())
     echo(f"[2/3] synthesised a {frames}-frame single-plane deep knee bend of subject {DEMO_SUBJECT} "
          f"into {study} in {time.perf_counter() - t1:.1f} s")
+    session_dir = _build_session(study, out_dir / "session")
+    echo(f"      study store (same code as `fluorokin session new --from`): {session_dir}")
 
     t2 = time.perf_counter()
     meshes = {bone: load_mesh(study / "models" / f"{bone}.ply", require_closed=True) for bone in _DEMO_BONES}

@@ -581,7 +581,7 @@ def read_pose_file(path, bone: str | None = None, convention: str = "jt", tra_co
 
 def import_poses(study: Study, bone: str, file, camera: str | None = None, *, kind: str = "seed",
                  rows: str = "auto", convention: str = "jt", tra_column: int | None = None,
-                 who: str | None = None) -> dict:
+                 who: str | None = None, undoable: bool = True) -> dict:
     """Import one bone's poses from a file into the study as one undoable event.
 
     ``camera``: the camera whose frame the file's poses are in (default: camera 1);
@@ -637,7 +637,7 @@ def import_poses(study: Study, bone: str, file, camera: str | None = None, *, ki
     if not poses:
         raise StudyImportError(f"{path}: no poses to import (every row is empty)")
     event = study.save_poses(bone, poses, kind, source=f"{path.name} ({convention}, {camera})", who=who,
-                             action=f"import {kind} poses {bone}")
+                             action=f"import {kind} poses {bone}", undoable=undoable)
     return {"event": event, "frames": sorted(poses), "skipped": skipped, "rows": rows}
 
 
@@ -705,7 +705,8 @@ def _from_synth(src: Path, folder: Path, user, side, which: str) -> Study:
             raise StudyImportError(f"{src / 'truth.json'}: {len(frames)} frames of truth for {n} frames of images")
         for b in bones:
             poses = {i: Pose(np.asarray(fr["poses"][b], float)) for i, fr in enumerate(frames) if b in fr.get("poses", {})}
-            study.save_poses(b, poses, "reference", source="synthetic truth (truth.json)", action=f"truth {b}")
+            study.save_poses(b, poses, "reference", source="synthetic truth (truth.json)", action=f"truth {b}",
+                             undoable=False)
 
     numbers = [int(fr.get("index", i)) for i, fr in enumerate(frames)] if frames else None
     return create_study(folder, cams, cal, models, side=side, acs=acs, user=user, extra_files=extra,
@@ -741,7 +742,7 @@ def _from_kneel1(src: Path, folder: Path, user, side: str) -> Study:
         for bone, name in (("femur", "fem.jts"), ("tibia", "tib.jts")):
             p = src / "poses" / name
             if bone in models and p.is_file():
-                import_poses(study, bone, p, "cam1", kind="reference", rows="index")
+                import_poses(study, bone, p, "cam1", kind="reference", rows="index", undoable=False)
 
     return create_study(folder, {"cam1": src / "images"}, {"cam1": src / "calibration.txt"}, models, side=side,
                         acs=acs, user=user, name="jointtrack-kneel1", on_created=refs,
@@ -768,10 +769,10 @@ def _from_subject0(src: Path, folder: Path, user, side: str) -> Study:
 
     def refs(study: Study):
         import_poses(study, "femur", src / "poses" / "cam1_fem_poses.jts", "cam1", kind="reference", rows="number",
-                     convention="subject0-jts")
+                     convention="subject0-jts", undoable=False)
         for bone, name in (("femur", "cam1_fem.jtak"), ("tibia", "cam1_tib.jtak")):
             import_poses(study, bone, src / "poses" / name, "cam1", kind="seed", rows="number",
-                         convention=f"subject0-jtak-{bone}")
+                         convention=f"subject0-jtak-{bone}", undoable=False)
 
     return create_study(folder, {"cam1": src / "cam1", "cam2": src / "cam2"},
                         {"cam1": src / "calibration" / "Camcal1.txt", "cam2": src / "calibration" / "Camcal2.txt"},

@@ -793,11 +793,15 @@ class Study:
             tx.note(f"frame {frame} {bone}: acceptance by {acc['who']} revoked (pose changed)")
 
     def save_poses(self, bone: str, poses: dict, kind: str = "seed", *, source: str | None = None,
-                   who: str | None = None, action: str | None = None) -> int:
-        """Many poses of one bone in one event: ``{frame: pose}`` (an import, a tracked sequence)."""
+                   who: str | None = None, action: str | None = None, undoable: bool = True) -> int:
+        """Many poses of one bone in one event: ``{frame: pose}`` (an import, a tracked sequence).
+
+        ``undoable=False`` records the event in the history but keeps it off the undo stack
+        (reference poses imported with a study's creation).
+        """
         if kind not in POSE_KINDS:
             raise StudyError(f"pose kind must be one of {', '.join(POSE_KINDS)}, got {kind!r}")
-        with self.transaction(action or f"save {len(poses)} {kind} poses of {bone}", who) as tx:
+        with self.transaction(action or f"save {len(poses)} {kind} poses of {bone}", who, undoable) as tx:
             for frame, pose in poses.items():
                 blob = _matrix_blob(pose)
                 self._write_pose(tx, int(frame), bone, kind, blob, source=source)

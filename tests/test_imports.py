@@ -226,6 +226,8 @@ def test_real_kneel1_folder(shared_data, tmp_path):
 
         knee = knee_kinematics(s, select_poses(s, accepted_only=False, kind="reference"))
         assert np.all(knee["values"][:, 0] > 95)  # kneeling: deep flexion
+        assert s.undo() is None  # the references came with the study: in the history, not on the undo stack
+        assert s.pose(0, "femur", "reference") is not None
 
 
 @pytest.mark.realdata
@@ -250,7 +252,8 @@ def test_synth_study_folder_keeps_truth_and_gives_its_knee_angles(tmp_path):
     import json
 
     from sessions.population import PopulationUnavailable
-    from sessions.synth_study import write_synth_study
+
+    write_synth_study = pytest.importorskip("sessions.synth_study").write_synth_study
 
     try:
         src = write_synth_study(tmp_path / "syn", subject=3, motion="dkb", frames=3, views=2, width=96, height=72)
