@@ -84,11 +84,14 @@ def run_terminal_demo(out_dir: Path, frames: int = 12, echo=print) -> int:
         for bone in _DEMO_BONES:
             pose = Pose(np.array(frame["poses"][bone]))
             samples = occluding_contour(meshes[bone], pose, camera).sample(2.0)
-            errors[bone].append(float(np.median(sample_map(distance, samples, outside=20.0))))
+            # Most of each bone's shaft leaves the field of view: score only what is in the frame.
+            inside = (samples[:, 0] >= 0) & (samples[:, 0] <= width - 1) & (samples[:, 1] >= 0) & (samples[:, 1] <= height - 1)
+            if inside.any():
+                errors[bone].append(float(np.median(sample_map(distance, samples[inside]))))
             models.append((bone, meshes[bone], pose))
         write_image(overlays / f"{int(frame['index']):06d}.png", draw_overlay(image, camera, models))
     echo(f"[3/3] edges detected in {len(truth['frames'])} frames; projected true contours vs image edges, "
-         f"median distance per frame (px):")
+         f"median distance of the in-view contour points per frame (px):")
     for bone in _DEMO_BONES:
         e = np.array(errors[bone])
         echo(f"      {bone:6s} median {np.median(e):.2f}  worst frame {e.max():.2f}")
