@@ -71,7 +71,7 @@ from recon.camera import JOINTTRACK_TO_OPENCV, rebase_to_first_camera
 from recon.pose import Pose
 
 from .images import IMAGE_SUFFIXES, ImageFileError, read_image_stack, write_image
-from .store import DB_NAME, POSE_KINDS, Study, StudyError, _ranges, camera_to_json, current_user, sha256_file
+from .store import POSE_KINDS, Study, StudyError, _ranges, camera_to_json, sha256_file
 
 __all__ = [
     "StudyImportError", "check_name", "scan_frames", "parse_model_spec", "create_study", "import_poses",

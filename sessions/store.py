@@ -51,7 +51,7 @@ import hashlib
 import json
 import os
 import sqlite3
-import time
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -414,6 +414,9 @@ class Study:
         self.user = current_user(user)
         self.problems: list[str] = []
         self._camera_cache: dict[str, Camera] | None = None
+        # One connection may be shared by threads (the viewer's callbacks run in a pool): writes
+        # from different threads are serialised here, as writes from other processes are by SQLite.
+        self._mutex = threading.RLock()
 
     # -- lifecycle --------------------------------------------------------------------------
     @staticmethod
@@ -527,30 +530,32 @@ class Study:
     @contextmanager
     def _lock(self):
         """BEGIN IMMEDIATE ... COMMIT (ROLLBACK on error)."""
-        conn = self.conn
-        if conn.in_transaction:
-            yield conn
-            return
-        conn.execute("BEGIN IMMEDIATE")
-        try:
-            yield conn
-        except BaseException:
+        with self._mutex:
+            conn = self.conn
             if conn.in_transaction:
-                conn.execute("ROLLBACK")
-            raise
-        conn.execute("COMMIT")
+                yield conn
+                return
+            conn.execute("BEGIN IMMEDIATE")
+            try:
+                yield conn
+            except BaseException:
+                if conn.in_transaction:
+                    conn.execute("ROLLBACK")
+                raise
+            conn.execute("COMMIT")
 
     @contextmanager
     def transaction(self, action: str, who: str | None = None, undoable: bool = True):
         """Group several changes into one event (one undo step): ``with study.transaction("...") as tx:``."""
-        if self.conn.in_transaction:
-            raise StudyError("transactions do not nest")
-        with self._lock():
-            tx = _Tx(self, action, current_user(who) if who else self.user)
-            tx.undoable = undoable
-            yield tx
-            if tx.changes or not undoable:
-                self._append_event(tx, "do", None, undoable)
+        with self._mutex:
+            if self.conn.in_transaction:
+                raise StudyError("transactions do not nest")
+            with self._lock():
+                tx = _Tx(self, action, current_user(who) if who else self.user)
+                tx.undoable = undoable
+                yield tx
+                if tx.changes or not undoable:
+                    self._append_event(tx, "do", None, undoable)
 
     def _next_event_id(self) -> int:
         row = self.conn.execute("SELECT seq FROM sqlite_sequence WHERE name = 'events'").fetchone()

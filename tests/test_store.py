@@ -265,3 +265,17 @@ def test_summary_is_json_ready(study):
     s = study.summary()
     json.dumps(s)
     assert s["frames"] == 6 and s["bones"][0]["acs"] == "model-axes:+x+y+z"
+
+
+def test_threads_sharing_one_study_are_serialised(study):
+    from concurrent.futures import ThreadPoolExecutor
+
+    study.save_pose(5, "tibia", Pose.identity())
+
+    def nudge(_):
+        study.modify_pose(5, "tibia", lambda p: Pose.from_rt(p.rotation, p.translation_mm + [0, 1, 0]))
+
+    with ThreadPoolExecutor(4) as pool:
+        list(pool.map(nudge, range(60)))
+    assert study.pose(5, "tibia").pose.translation_mm[1] == pytest.approx(60)
+    assert study.integrity_check() == "ok"
