@@ -144,3 +144,29 @@ def test_negative_pose_values_are_accepted_after_the_flag(tmp_path):
     # x = -10 mm at 800 mm with f = 2000 px moves the ball 25 px left of centre (99.5)
     assert cols.mean() == pytest.approx(99.5 - 25.0, abs=0.5)
     assert rows.mean() == pytest.approx(99.5 - 12.5, abs=0.5)  # y up in the JointTrack frame
+
+
+@pytest.mark.network
+def test_synth_command_writes_a_study_whose_truth_overlays_its_frames(tmp_path, capsys):
+    from recon.camera import rebase_to_first_camera
+    from recon.pose import Pose
+    from recon.render import silhouette_mask
+    from sessions.calibration import read_calibration
+    from sessions.models import load_mesh
+
+    out = tmp_path / "study"
+    assert main(["synth", "--subject", "5", "--motion", "dkb", "--frames", "3", "--views", "2", "--flat",
+                 "--width", "320", "--height", "240", "--out", str(out)]) == 0
+    truth = json.loads((out / "truth.json").read_text())
+    assert truth["subject"] == 5 and truth["views"] == 2 and len(truth["frames"]) == 3
+    cams = rebase_to_first_camera([read_calibration(out / "calibration" / f"{c}.txt", name=c) for c in ("cam1", "cam2")])
+    femur = load_mesh(out / "models" / "femur.ply", require_closed=True)
+    for frame in truth["frames"]:
+        pose = Pose(np.array(frame["poses"]["femur"]))
+        for cam in cams:
+            image = read_image(out / frame["files"][cam.name])
+            dark = image < image.max() - 10  # flat mode: bone is the darker of two levels
+            mask = silhouette_mask(femur, pose, cam)
+            assert (mask & dark).sum() / mask.sum() > 0.97
+    assert main(["info", str(out)]) == 0
+    assert "synthetic study" in capsys.readouterr().out

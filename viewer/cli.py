@@ -125,7 +125,7 @@ def cmd_synth(args) -> int:
         out = write_synth_study(
             Path(args.out), subject=subject, motion=args.motion, frames=args.frames, views=args.views,
             flat=args.flat, seed=args.seed, image_format=args.format, width=args.width, height=args.height,
-            progress=step,
+            progress=step, beads=args.beads, distortion_k1=args.distortion_k1,
         )
     print(f"wrote study {out}: subject {subject}, motion {args.motion}, {args.frames} frame(s), "
           f"{args.views} view(s){' flat-shaded' if args.flat else ''}; truth in {out / 'truth.json'}")
@@ -212,6 +212,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--format", choices=["tif", "png"], default="tif", help="frame file type")
     p.add_argument("--width", type=int, default=640)
     p.add_argument("--height", type=int, default=480)
+    p.add_argument("--beads", action="store_true", help="add a steel bead grid in front of each detector")
+    p.add_argument("--distortion-k1", type=float, default=None,
+                   help="image-intensifier pincushion k1 (> 0); the truth keeps the coefficients")
     p.set_defaults(func=cmd_synth)
 
     p = sub.add_parser("info", help="what fluorokin reads from a model, calibration, image or pose file")
