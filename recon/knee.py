@@ -59,6 +59,7 @@ import numba
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from .kinematics import anatomical_frame, side_sign, sphere_fit
 from .mesh import MeshError, SurfaceMesh
 
 __all__ = [
@@ -104,47 +105,13 @@ class KneeLandmarks:
             object.__setattr__(self, name, int(np.asarray(getattr(self, name)).reshape(-1)[0]))
 
 
-def sphere_fit(points) -> tuple[np.ndarray, float]:
-    """Least-squares sphere through (N, 3) points: ``(centre, radius)`` (mm)."""
-    p = np.asarray(points, dtype=float)
-    if len(p) < 4:
-        raise ValueError(f"a sphere fit needs at least 4 points, got {len(p)}")
-    a = np.c_[2.0 * p, np.ones(len(p))]
-    b = (p * p).sum(axis=1)
-    x, *_ = np.linalg.lstsq(a, b, rcond=None)
-    centre = x[:3]
-    return centre, float(np.sqrt(max(x[3] + centre @ centre, 0.0)))
-
-
-def _frame(origin, y_axis, z_hint) -> np.ndarray:
-    y = np.asarray(y_axis, float)
-    y = y / np.linalg.norm(y)
-    z = np.asarray(z_hint, float)
-    z = z - (z @ y) * y
-    nz = np.linalg.norm(z)
-    if nz < 1e-9:
-        raise ValueError("degenerate anatomical frame: the medial-lateral direction is parallel to the long axis")
-    z = z / nz
-    x = np.cross(y, z)
-    m = np.eye(4)
-    m[:3, :3] = np.c_[x, y, z]
-    m[:3, 3] = origin
-    return m
-
-
-def _right_sign(side: str) -> float:
-    if side not in ("right", "left"):
-        raise ValueError(f"side must be 'right' or 'left', got {side!r}")
-    return 1.0 if side == "right" else -1.0
-
-
 def femur_frame(vertices, landmarks: KneeLandmarks, side: str = "right") -> np.ndarray:
     """The femur's anatomical frame as a 4x4 (frame -> the vertices' coordinates); see the module notes."""
     v = np.asarray(vertices, float)
     hip, _ = sphere_fit(v[landmarks.femur_head])
     lat, med = v[landmarks.femur_lateral_epicondyle], v[landmarks.femur_medial_epicondyle]
     origin = 0.5 * (lat + med)
-    return _frame(origin, hip - origin, _right_sign(side) * (lat - med))
+    return anatomical_frame(origin, hip - origin, side_sign(side) * (lat - med))
 
 
 def tibia_frame(tibia_vertices, fibula_vertices, landmarks: KneeLandmarks, side: str = "right") -> np.ndarray:
@@ -157,7 +124,7 @@ def tibia_frame(tibia_vertices, fibula_vertices, landmarks: KneeLandmarks, side:
     else:
         ankle = medial_malleolus
     lat, med = t[landmarks.tibia_lateral_condyle], t[landmarks.tibia_medial_condyle]
-    return _frame(origin, origin - ankle, _right_sign(side) * (lat - med))
+    return anatomical_frame(origin, origin - ankle, side_sign(side) * (lat - med))
 
 
 def rigid_transform(source, target) -> np.ndarray:
@@ -198,7 +165,7 @@ class JointPose:
 
     def matrix(self, side: str = "right") -> np.ndarray:
         """The 4x4 tibia -> femur transform."""
-        s = _right_sign(side)
+        s = side_sign(side)
         r = Rotation.from_euler(
             "ZXY", [-self.flexion_deg, s * self.adduction_deg, s * self.internal_rotation_deg], degrees=True
         ).as_matrix()
@@ -210,7 +177,7 @@ class JointPose:
     @classmethod
     def from_matrix(cls, tibia_to_femur, side: str = "right") -> "JointPose":
         m = np.asarray(tibia_to_femur, float)
-        s = _right_sign(side)
+        s = side_sign(side)
         z, x, y = Rotation.from_matrix(m[:3, :3]).as_euler("ZXY", degrees=True)
         origin = -m[:3, :3].T @ m[:3, 3]
         return cls(float(-z), float(s * x), float(s * y), tuple(float(v) for v in origin))
@@ -383,7 +350,7 @@ def _contact_grid(knee: Knee) -> dict:
         # Only the articular cells: keep cells whose surface lies close to the plateau level.
         zs = z0 + h * np.arange(nz)
         split = float(knee.landmarks_mm["tibia/condyle_midpoint"][2])
-        s = _right_sign(knee.side)
+        s = side_sign(knee.side)
         lateral_side = (zs - split) * s > knee.eminence_half_width_mm   # z is lateral for a right knee
         medial_side = (zs - split) * s < -knee.eminence_half_width_mm
         femur = knee.femur
@@ -497,7 +464,7 @@ def build_knee(
     flexion is set to 0 and the joint is seated (both compartment gaps = ``cartilage_gap_mm``).
     The fibula keeps its relation to the tibia and moves with it.
     """
-    _right_sign(side)
+    side_sign(side)
     if not cartilage_gap_mm >= 0:
         raise ValueError(f"the cartilage gap must be >= 0 mm, got {cartilage_gap_mm}")
     for mesh in (femur, tibia) + ((fibula,) if fibula is not None else ()):

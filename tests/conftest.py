@@ -16,3 +16,14 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.skip(f"real data not found at {SHARED_DATA} (set FLUOROKIN_SHARED_DATA)")
     return SHARED_DATA
+
+
+@pytest.fixture(scope="session")
+def population():
+    """The real bone population (right side), fetched once into assets/cache/."""
+    from sessions.population import PopulationUnavailable, load_population
+
+    try:
+        return load_population()
+    except PopulationUnavailable as exc:
+        pytest.skip(str(exc))

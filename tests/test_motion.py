@@ -21,16 +21,6 @@ pytestmark = pytest.mark.network
 
 
 @pytest.fixture(scope="module")
-def population():
-    from sessions.population import PopulationUnavailable, load_population
-
-    try:
-        return load_population()
-    except PopulationUnavailable as exc:
-        pytest.skip(str(exc))
-
-
-@pytest.fixture(scope="module")
 def mean_knee(population):
     return knee_from_population(population, "mean")
 

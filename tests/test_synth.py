@@ -254,16 +254,6 @@ def test_real_fluoroscopy_has_the_same_polarity(shared_data, camera, sphere):
 
 
 @pytest.fixture(scope="module")
-def population():
-    from sessions.population import PopulationUnavailable, load_population
-
-    try:
-        return load_population()
-    except PopulationUnavailable as exc:
-        pytest.skip(str(exc))
-
-
-@pytest.fixture(scope="module")
 def mean_knee(population):
     from recon.knee import knee_from_population
 
