@@ -201,22 +201,31 @@ def format_table(report: dict) -> str:
     """A fixed-width text table of a :func:`bench_render` report."""
     mesh, machine = report["mesh"], report["machine"]
     width, height = report["image_size"]
-    lines = [
+    header = [
         f"render benchmark: {mesh['name']}, {mesh['faces']} faces, covering {100 * mesh['image_coverage']:.0f} % "
         "of the image",
         f"mesh: {mesh.get('source', '')}",
         f"image {width}x{height}, {report['runs']} runs, {machine['cpu_count']} CPUs, {machine['platform']}",
+    ]
+    return results_table(report, header, first_column="function")
+
+
+def results_table(report: dict, header: list[str], first_column: str = "operation") -> str:
+    """The timing table every benchmark prints: header lines, one row per result, library versions.
+
+    ``report["results"]`` maps a name to ``{median_ms, p90_ms, min_ms, target_ms, meets_target}``;
+    a ``None`` target prints as a dash (measured, not gated).
+    """
+    lines = header + [
         "",
-        f"{'function':<20}{'median ms':>11}{'p90 ms':>10}{'min ms':>10}{'target ms':>11}  ok",
+        f"{first_column:<20}{'median ms':>11}{'p90 ms':>10}{'min ms':>10}{'target ms':>11}  ok",
         "-" * 66,
     ]
     for name, r in report["results"].items():
-        ok = "yes" if r["meets_target"] else "NO"
-        lines.append(
-            f"{name:<20}{r['median_ms']:>11.3f}{r['p90_ms']:>10.3f}{r['min_ms']:>10.3f}{r['target_ms']:>11.2f}  {ok}"
-        )
-    versions = ", ".join(f"{k} {v}" for k, v in report["library_versions"].items())
-    lines += ["", versions]
+        ok = "-" if r["meets_target"] is None else ("yes" if r["meets_target"] else "NO")
+        target = "" if r["target_ms"] is None else f"{r['target_ms']:.2f}"
+        lines.append(f"{name:<20}{r['median_ms']:>11.3f}{r['p90_ms']:>10.3f}{r['min_ms']:>10.3f}{target:>11}  {ok}")
+    lines += ["", ", ".join(f"{k} {v}" for k, v in report["library_versions"].items())]
     return "\n".join(lines)
 
 

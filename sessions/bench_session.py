@@ -170,19 +170,14 @@ def bench_session(runs: int = 20, n_frames: int = 600, workdir: Path | None = No
 
 
 def format_table(report: dict) -> str:
+    """A fixed-width text table of a :func:`bench_session` report."""
+    from .bench import results_table
+
     s, machine = report["study"], report["machine"]
-    lines = [
+    header = [
         f"session benchmark: {s['frames']} frames x {s['bones']} bones, {s['cameras']} camera "
         f"({s['image_size'][0]}x{s['image_size'][1]} TIFF), database {s['database_bytes'] / 1e6:.1f} MB, "
         f"{s['events']} events",
         f"{report['runs']} runs, {machine['cpu_count']} CPUs, {machine['platform']}",
-        "",
-        f"{'operation':<20}{'median ms':>11}{'p90 ms':>10}{'min ms':>10}{'target ms':>11}  ok",
-        "-" * 66,
     ]
-    for name, r in report["results"].items():
-        ok = "-" if r["meets_target"] is None else ("yes" if r["meets_target"] else "NO")
-        target = "" if r["target_ms"] is None else f"{r['target_ms']:.1f}"
-        lines.append(f"{name:<20}{r['median_ms']:>11.3f}{r['p90_ms']:>10.3f}{r['min_ms']:>10.3f}{target:>11}  {ok}")
-    lines += ["", ", ".join(f"{k} {v}" for k, v in report["library_versions"].items())]
-    return "\n".join(lines)
+    return results_table(report, header)

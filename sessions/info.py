@@ -44,6 +44,11 @@ def _describe_poses(path: Path) -> dict:
 
 
 def _describe_folder(path: Path) -> dict:
+    from .store import DB_NAME, Study
+
+    if (path / DB_NAME).is_file():
+        with Study.open(path, verify="quick") as study:
+            return {"kind": "fluorokin study", **study.summary()}
     truth = path / "truth.json"
     if truth.is_file():
         import json
@@ -56,4 +61,4 @@ def _describe_folder(path: Path) -> dict:
             "views": data.get("views"),
             "frames": len(data.get("frames", [])),
         }
-    raise ValueError(f"{path}: a folder, but not a study fluorokin knows (no truth.json)")
+    raise ValueError(f"{path}: a folder, but not a study fluorokin knows (no study database, no truth.json)")

@@ -143,10 +143,12 @@ def cmd_bench(args) -> int:
     from sessions import bench
 
     if args.what == "render":
-        report = bench.bench_render(runs=args.runs)
-    else:  # argparse restricts the choices
-        raise CommandError(f"unknown benchmark {args.what!r}")
-    print(bench.format_table(report))
+        report, table = bench.bench_render(runs=args.runs), bench.format_table
+    else:  # "session": argparse restricts the choices
+        from sessions import bench_session
+
+        report, table = bench_session.bench_session(runs=args.runs), bench_session.format_table
+    print(table(report))
     out = Path(args.out or f"bench-{args.what}.json")
     bench.write_report(report, out)
     print(f"wrote {out}")
@@ -233,7 +235,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_overlay)
 
     p = sub.add_parser("bench", help="benchmarks: a readable table and a JSON report")
-    p.add_argument("what", choices=["render"])
+    p.add_argument("what", choices=["render", "session"])
     p.add_argument("--runs", type=int, default=20)
     p.add_argument("--out", help="JSON report path (default: bench-WHAT.json)")
     p.set_defaults(func=cmd_bench)
