@@ -1,0 +1,844 @@
+"""Registration of one frame: the poses of one or two bones seen by one or two cameras.
+
+:func:`register_frame` minimises a :class:`recon.costs.FrameCost` (edge distance and/or
+Zhang's one-to-one matched residuals, plus a collision penalty for two bones) over the
+local pose parameters of every bone jointly (rotation vector about the camera-1 axes
+through the bone's centroid, centroid translation in mm, optionally Zhang's isotropic
+scale factor), coarse to fine over the truncation schedule (20 -> 10 -> 5 px by default),
+from several starts, and keeps the lowest final cost.
+
+Optimisers (``options.method``)
+-------------------------------
+``"lm"``
+    Levenberg-Marquardt with Marquardt's diagonal scaling on the analytic Jacobian. Every
+    iteration re-extracts the occluding contours (and re-matches the one-to-one pairs) at
+    the current estimate, so the objective is always the true one; a trial step is kept
+    only if it lowers the cost.
+``"pattern"``
+    A pattern search on the same cost, as in the KPCA paper: poll +/- one step along each
+    pattern direction, move to the best improving poll point and double that step, else
+    halve all steps; stop when every step is below its tolerance. The pattern is the
+    eigenbasis of the local Gauss-Newton Hessian (one Jacobian per stage), so that the
+    poorly determined depth and out-of-plane directions get steps of their own size.
+``"auto"``
+    ``"lm"``; when LM did not converge, a pattern search is run from its result and the
+    lower cost kept.
+
+Starts (``options.starts``)
+---------------------------
+``"auto"``: the given start, then from its result four out-of-plane tilts
+(:func:`tilted_states`) and, single-plane only, the out-of-plane "mirror" of the
+result (see :func:`mirror_states`) -- near-symmetric implants such as femoral components
+have a second minimum where the out-of-plane tilt is flipped, ~10-15 deg away. ``"single"``:
+only the given start. ``"mirror"``: always add the mirrors. ``"grid64"``: Zhang's 64
+starting rotations (a 4 x 4 x 4 grid of offsets about the camera axes, +/- 1.5 steps of
+``grid_step_deg``) run at the coarsest truncation, then the best few refined. An ``int``
+``n``: ``n`` extra random perturbations (``perturb_deg``, ``perturb_mm``, seeded).
+Every start tried is reported in :attr:`RegistrationResult.starts`.
+
+Progress and cancellation follow :mod:`recon.progress`: ``callback(Progress)`` after
+every iteration, and a set :class:`~recon.progress.CancelToken` raises
+:class:`~recon.progress.Cancelled` whose ``partial`` is the best result so far (marked
+``cancelled``).
+
+Uncertainty
+-----------
+From the final linearisation: ``cov = (J^T J)^-1 * s^2`` with ``s^2 = r^T r / (m - p)`` over
+the m residuals that carry information (points within the truncation distance), i.e.
+Zhang's precision. It ignores the correlation between neighbouring contour samples, so
+it is optimistic; use it to compare frames and DOFs. Reported per bone and DOF in mm and
+deg, both for the local parameters (rotations about the camera-1 axes through the
+centroid, centroid translation along them) and for the JointTrack parameters.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .costs import (
+    contour_sample, edge_polarity, project_with_jacobian, DEFAULT_TRUNCATIONS_PX, BoneState, CollisionPenalty, CostWeights, FrameCost, FrameEvidence, Linearisation,
+    model_centre, visible_fraction,
+)
+from .features import sample_map
+from .mesh import SurfaceMesh
+from .pose import Pose, pose_distance
+from .progress import Cancelled, CancelToken, Progress, ProgressCallback, check_cancelled
+
+__all__ = [
+    "RegistrationOptions", "RegistrationResult", "StartRecord", "register_frame", "mirror_states",
+    "perturbed_states", "tilted_states", "grid64_states", "METHODS",
+]
+
+METHODS = ("auto", "lm", "pattern")
+_LOCAL_DOFS = ("rx_deg", "ry_deg", "rz_deg", "x_mm", "y_mm", "z_mm")
+_JT_DOFS = ("x_mm", "y_mm", "z_mm", "z_rot_deg", "x_rot_deg", "y_rot_deg")
+
+
+@dataclass(frozen=True)
+class RegistrationOptions:
+    """Settings of :func:`register_frame` (defaults measured on the real Kneel_1 frames).
+
+    method : "auto", "lm" or "pattern" (see the module notes).
+    truncations_px : the coarse-to-fine truncation schedule; ``None``: (20, 10, 5) px for one
+        view, (60, 20, 10, 5) for two (a depth error of camera 1 is an in-plane offset of
+        tens of pixels in camera 2).
+    weights : :class:`recon.costs.CostWeights` (edge, matched, collision).
+    spacing_px : contour sample spacing in the image.
+    contour : "outer" (silhouette outline; implants) or "all" (with internal contours).
+    edge_offset_px : edge-bias correction, px inward (see :class:`recon.costs.FrameCost`). The
+        default 0.5 px was measured on the real implants (the steepest gradient lies 0.3-0.9 px
+        inside the reference outlines); issue 3 item 6 calibrates it on synthetic images.
+    edge_model : "auto", "line" or "distance" (see :class:`recon.costs.FrameCost`).
+    polarity : +1 (the model is darker than its surroundings: bone and metal in fluoroscopy as
+        displayed here, the default), -1 (brighter: inverted displays), 0 (either), or "auto"
+        (decided per view from the edges at the initial pose, see
+        :func:`recon.costs.edge_polarity`; unreliable when the start is tens of pixels off).
+    fit_scale : also fit Zhang's isotropic scale factor per bone.
+    max_iterations : LM iterations per truncation stage (pattern search: polls per stage x 4).
+    starts : "auto", "single", "mirror", "grid64" or an int (see the module notes).
+    refine_truncations_px : schedule for the extra starts (they begin near a minimum).
+    mirror_max_deg : largest out-of-plane flip tried as a mirror start.
+    tilt_deg : "auto" starts also re-start from the first result tilted by +/- this much
+        about the two axes across camera 1's line of sight (0: no tilts).
+    grid_step_deg, grid_keep : the 64-start grid spacing and how many are refined.
+    perturb_deg, perturb_mm, seed : random extra starts.
+    max_step_rad, max_step_mm : the largest LM step per bone.
+    inplane_first : single-plane only: begin the given start with an LM stage restricted to
+        the in-plane DOFs (rotation about the line of sight, translation across it), as
+        Fregly orders the search, so that an in-plane offset is not absorbed by out-of-plane
+        rotation.
+    min_inlier_fraction : flag "poor_fit" when fewer contour samples end within the final
+        truncation of an edge (per bone and view).
+    collision_tolerance_mm : penetration allowed before the collision term acts.
+    depth_search_mm, depth_step_mm : two views only: before the given start's first stage,
+        each bone is slid along camera 1's line of sight by up to +/- ``depth_search_mm`` and
+        put where the coarsest cost is lowest (0: no search).
+    max_travel_mm : a step that takes a bone's centroid further than this from where the
+        registration started is refused (guards against running away along the flat depth
+        direction when the model has lost the edges).
+    """
+
+    method: str = "auto"
+    truncations_px: tuple | None = None
+    weights: CostWeights = CostWeights()
+    spacing_px: float = 2.0
+    contour: str = "outer"
+    edge_offset_px: float = 0.5
+    edge_model: str = "auto"
+    polarity: str | int = 1
+    coarse_edge_model: str | None = None
+    inplane_first: bool = True
+    fit_scale: bool = False
+    max_iterations: int = 40
+    starts: str | int = "auto"
+    refine_truncations_px: tuple = (10.0, 5.0)
+    mirror_max_deg: float = 40.0
+    tilt_deg: float = 5.0
+    grid_step_deg: float = 10.0
+    grid_keep: int = 3
+    perturb_deg: float = 8.0
+    perturb_mm: float = 3.0
+    seed: int = 0
+    max_step_rad: float = 0.1
+    max_step_mm: float = 40.0
+    min_inlier_fraction: float = 0.5
+    collision_tolerance_mm: float = 0.5
+    max_travel_mm: float = 150.0
+    depth_search_mm: float = 40.0
+    depth_step_mm: float = 2.0
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"unknown method {self.method!r} (expected one of {', '.join(METHODS)})")
+        if self.truncations_px is not None and (not self.truncations_px
+                                                or any(not (float(t) > 0) for t in self.truncations_px)):
+            raise ValueError(f"truncations must be positive pixel distances, got {self.truncations_px}")
+        if isinstance(self.starts, str) and self.starts not in ("auto", "single", "mirror", "grid64"):
+            raise ValueError(f"unknown starts {self.starts!r} (auto, single, mirror, grid64 or a number)")
+        if not isinstance(self.starts, str) and int(self.starts) < 0:
+            raise ValueError("the number of extra starts must be >= 0")
+        if not self.spacing_px > 0:
+            raise ValueError("the contour sample spacing must be positive")
+
+
+@dataclass
+class StartRecord:
+    """One start tried: where it began, where it ended, its final cost."""
+
+    label: str
+    start: dict
+    poses: dict
+    cost: float
+    iterations: int
+    converged: bool
+    scales: dict | None = None
+
+
+@dataclass
+class RegistrationResult:
+    """The outcome of :func:`register_frame`.
+
+    poses : final pose per bone (model -> world, i.e. camera 1).
+    cost, terms : final cost at the last truncation and its weighted terms.
+    iterations, evaluations : optimiser iterations and cost evaluations, all starts.
+    seconds : wall time.
+    converged : the kept start converged in its last stage.
+    scales : fitted scale per bone (``None`` without ``fit_scale``); the scaled model is
+        ``X = R (c + s (X_model - c)) + t`` with ``c = centres_mm[bone]``.
+    std_local : per bone, 1-sigma of rotations about the camera-1 axes through the centroid
+        (deg) and of the centroid's position (mm); keys ``rx_deg .. z_mm`` (+ ``scale``).
+    std_jts : per bone, 1-sigma of the JointTrack parameters ``x_mm, y_mm, z_mm, z_rot_deg,
+        x_rot_deg, y_rot_deg``.
+    covariance : per bone, the local-parameter covariance (rad, mm[, scale]).
+    inlier_fraction : per bone and view (``"femur/cam1"``), fraction of contour samples
+        within the final truncation of an image edge.
+    starts : every start tried (the kept one is ``starts[best_start]``).
+    flags : reasons to review the result ("not_converged", "poor_fit", "ambiguous_mirror",
+        "partly_outside_view", ...). Empty when nothing looked wrong.
+    cancelled : True for the partial result carried by :class:`recon.progress.Cancelled`.
+    """
+
+    poses: dict
+    cost: float
+    terms: dict
+    iterations: int
+    seconds: float
+    converged: bool
+    method: str
+    scales: dict | None = None
+    std_local: dict = field(default_factory=dict)
+    std_jts: dict = field(default_factory=dict)
+    covariance: dict = field(default_factory=dict)
+    inlier_fraction: dict = field(default_factory=dict)
+    starts: list = field(default_factory=list)
+    best_start: int = 0
+    flags: list = field(default_factory=list)
+    evaluations: int = 0
+    cancelled: bool = False
+    centres_mm: dict = field(default_factory=dict)
+
+    @property
+    def pose(self) -> Pose:
+        """The pose of the first (or only) bone."""
+        return next(iter(self.poses.values()))
+
+    @property
+    def flagged(self) -> bool:
+        return bool(self.flags)
+
+
+# ---------------------------------------------------------------------------------------------
+# Start generation
+# ---------------------------------------------------------------------------------------------
+def _principal_axes(mesh: SurfaceMesh) -> np.ndarray:
+    cached = mesh.__dict__.get("_register_axes")
+    if cached is None:
+        v = mesh.vertices - model_centre(mesh)
+        _, vecs = np.linalg.eigh(v.T @ v)
+        cached = vecs.T.copy()
+        mesh.__dict__["_register_axes"] = cached
+    return cached
+
+
+def _with_rotation_about_centre(state: BoneState, centre_model, rotation_world: np.ndarray) -> BoneState:
+    c = np.asarray(centre_model, float)
+    c_world = state.pose.apply(c[None])[0]
+    r_new = rotation_world @ state.pose.rotation
+    return BoneState(Pose.from_rt(r_new, c_world - r_new @ c), state.scale)
+
+
+def mirror_states(mesh: SurfaceMesh, state: BoneState, camera, *, max_angle_deg: float = 40.0,
+                  min_angle_deg: float = 1.0) -> list[tuple[str, BoneState]]:
+    """Out-of-plane "mirror" poses of a nearly symmetric model seen by ``camera``.
+
+    With ``d`` the line of sight to the centroid in the model frame and ``n`` a principal
+    axis (a symmetry-plane normal of a near-symmetric model is one), viewing along
+    ``d' = 2 (d.n) n - d`` shows the same silhouette up to an in-plane rotation: the
+    out-of-plane tilt about ``n`` is flipped. Each flip of less than ``max_angle_deg`` gives a
+    start; the centroid stays put and the in-plane part is left to the optimiser.
+    """
+    c = model_centre(mesh)
+    c_world = state.pose.apply(c[None])[0]
+    a = c_world - camera.source_position_mm
+    a /= np.linalg.norm(a)
+    r = state.pose.rotation
+    d = r.T @ a
+    out = []
+    for k, n in enumerate(_principal_axes(mesh)):
+        d2 = 2.0 * (d @ n) * n - d
+        angle = math.degrees(math.acos(float(np.clip(d @ d2, -1.0, 1.0))))
+        if not (min_angle_deg <= angle <= max_angle_deg):
+            continue
+        axis = np.cross(d2, d)
+        axis /= np.linalg.norm(axis)
+        q = Rotation.from_rotvec(axis * math.radians(angle)).as_matrix()  # q @ d2 == d
+        r_new = r @ q
+        out.append((f"mirror axis {k} ({angle:.1f} deg)",
+                    BoneState(Pose.from_rt(r_new, c_world - r_new @ c), state.scale)))
+    return out
+
+
+def tilted_states(mesh: SurfaceMesh, state: BoneState, camera, *, tilt_deg: float = 5.0) -> list[tuple[str, BoneState]]:
+    """Four out-of-plane tilts of ``state``: +/- ``tilt_deg`` about the two axes across the line
+    of sight through the centroid (the DOFs single-plane registration resolves worst)."""
+    c = model_centre(mesh)
+    a = state.pose.apply(c[None])[0] - camera.source_position_mm
+    a /= np.linalg.norm(a)
+    u1 = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u1 /= np.linalg.norm(u1)
+    u2 = np.cross(a, u1)
+    out = []
+    for name, axis in (("u", u1), ("v", u2)):
+        for sign in (1.0, -1.0):
+            rot = Rotation.from_rotvec(axis * sign * math.radians(tilt_deg)).as_matrix()
+            out.append((f"tilt {'+' if sign > 0 else '-'}{tilt_deg:g} deg about {name}",
+                        _with_rotation_about_centre(state, c, rot)))
+    return out
+
+
+def perturbed_states(mesh: SurfaceMesh, state: BoneState, n: int, *, deg: float, mm: float,
+                     rng: np.random.Generator) -> list[tuple[str, BoneState]]:
+    """``n`` random perturbations: rotations uniform in +/- ``deg`` about each camera axis through
+    the centroid, centroid shifts uniform in +/- ``mm`` in x and y (and 5x that in z)."""
+    c = model_centre(mesh)
+    out = []
+    for i in range(n):
+        rv = np.radians(rng.uniform(-deg, deg, 3))
+        shift = rng.uniform(-1, 1, 3) * np.array([mm, mm, 5 * mm])
+        s = _with_rotation_about_centre(state, c, Rotation.from_rotvec(rv).as_matrix())
+        s = BoneState(Pose.from_rt(s.pose.rotation, s.pose.translation_mm + shift), s.scale)
+        out.append((f"random {i + 1}", s))
+    return out
+
+
+def grid64_states(mesh: SurfaceMesh, state: BoneState, *, step_deg: float = 10.0) -> list[tuple[str, BoneState]]:
+    """Zhang's 64 starting rotations: offsets of (-1.5, -0.5, 0.5, 1.5) x ``step_deg`` about each
+    camera axis through the centroid (rotation vectors), translation kept."""
+    c = model_centre(mesh)
+    offsets = (np.arange(4) - 1.5) * step_deg
+    out = []
+    for ax in offsets:
+        for ay in offsets:
+            for az in offsets:
+                rot = Rotation.from_rotvec(np.radians([ax, ay, az])).as_matrix()
+                out.append((f"grid ({ax:+.0f},{ay:+.0f},{az:+.0f})", _with_rotation_about_centre(state, c, rot)))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Optimisers
+# ---------------------------------------------------------------------------------------------
+class _Run:
+    """Book-keeping shared by the optimisers of one register_frame call."""
+
+    def __init__(self, names, callback, cancel, centres):
+        self.names = list(names)
+        self.callback = callback
+        self.cancel = cancel
+        self.iterations = 0
+        self.evaluations = 0
+        self.best: tuple[float, list] | None = None
+        self.centres = centres
+        self.started = time.perf_counter()
+        self.method = "lm"
+        self.anchor = None
+        self.max_travel_mm = float("inf")
+
+    def poses(self, states) -> dict:
+        return {n: s.pose for n, s in zip(self.names, states)}
+
+    def admissible(self, states) -> bool:
+        """False when a bone's centroid has travelled more than ``max_travel_mm`` from its start."""
+        if self.anchor is None:
+            return True
+        for s, c, a in zip(states, self.centres, self.anchor):
+            if np.linalg.norm(s.pose.apply(np.asarray(c)[None])[0] - a) > self.max_travel_mm:
+                return False
+        return True
+
+    def note(self, lin: Linearisation, stage: str) -> None:
+        self.iterations += 1
+        if self.best is None or lin.cost < self.best[0]:
+            self.best = (lin.cost, list(lin.states), dict(lin.terms))
+        if self.callback is not None:
+            self.callback(Progress(self.iterations, self.poses(lin.states), lin.cost, dict(lin.terms), None, stage))
+
+    def check(self) -> None:
+        if self.cancel is not None and self.cancel.cancelled:
+            partial = None
+            if self.best is not None:
+                cost, states, terms = self.best
+                partial = RegistrationResult(
+                    self.poses(states), cost, terms, self.iterations, time.perf_counter() - self.started, False,
+                    self.method, scales={n: s.scale for n, s in zip(self.names, states)},
+                    flags=["cancelled"], evaluations=self.evaluations, cancelled=True,
+                    centres_mm={n: np.asarray(c).tolist() for n, c in zip(self.names, self.centres)},
+                )
+            raise Cancelled("registration cancelled", partial)
+
+
+def _limit_step(delta: np.ndarray, k: int, max_rad: float, max_mm: float) -> np.ndarray:
+    delta = delta.copy()
+    for b in range(len(delta) // k):
+        rot = delta[b * k:b * k + 3]
+        tr = delta[b * k + 3:b * k + 6]
+        f = 1.0
+        nr, nt = np.linalg.norm(rot), np.linalg.norm(tr)
+        if nr > max_rad:
+            f = min(f, max_rad / nr)
+        if nt > max_mm:
+            f = min(f, max_mm / nt)
+        delta[b * k:b * k + k] *= f
+    return delta
+
+
+def _inplane_basis(cost: FrameCost, states, camera) -> np.ndarray:
+    """Columns spanning the in-plane DOFs of every bone in ``camera``: rotation about the line of
+    sight through the centroid and the two translations across it (Fregly: in-plane first)."""
+    k = cost.n_per_bone
+    basis = np.zeros((cost.n_params, 3 * len(states)))
+    for b, (state, c) in enumerate(zip(states, cost.centres)):
+        a = state.pose.apply(np.asarray(c, float)[None])[0] - camera.source_position_mm
+        a /= np.linalg.norm(a)
+        u1 = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+        u1 /= np.linalg.norm(u1)
+        u2 = np.cross(a, u1)
+        basis[b * k:b * k + 3, 3 * b] = a
+        basis[b * k + 3:b * k + 6, 3 * b + 1] = u1
+        basis[b * k + 3:b * k + 6, 3 * b + 2] = u2
+    return basis
+
+
+def _lm_stage(cost: FrameCost, states, run: _Run, options: RegistrationOptions, stage: str, *, final: bool,
+              basis: np.ndarray | None = None):
+    """Levenberg-Marquardt at one truncation, optionally in the span of ``basis`` (columns of
+    local-parameter steps). Returns ``(linearisation, converged)``."""
+    lin = cost.linearise(states)
+    run.evaluations += 1
+    ftol = 1e-6 if final else 1e-4
+    k = cost.n_per_bone
+    lam = 1e-3
+    nu = 2.0
+    for _ in range(options.max_iterations):
+        run.check()
+        jac, res = lin.jacobian, lin.residuals
+        if basis is not None:
+            jac = jac @ basis
+        g = jac.T @ res
+        h = jac.T @ jac
+        diag = np.diag(h).copy()
+        floor = 1e-9 * max(float(diag.max()), 1e-30)
+        diag = np.maximum(diag, floor)
+        accepted = None
+        for _inner in range(6):
+            try:
+                xi = np.linalg.solve(h + lam * np.diag(diag), -g)
+            except np.linalg.LinAlgError:
+                lam *= nu
+                nu *= 2.0
+                continue
+            delta = xi if basis is None else basis @ xi
+            limited = _limit_step(delta, k, options.max_step_rad, options.max_step_mm)
+            if basis is not None and not np.array_equal(limited, delta):
+                xi = xi * (np.linalg.norm(limited) / max(np.linalg.norm(delta), 1e-300))
+            delta = limited
+            trial_states = cost.step(lin.states, delta)
+            if not run.admissible(trial_states):
+                lam *= nu
+                nu *= 2.0
+                continue
+            trial = cost.linearise(trial_states)
+            run.evaluations += 1
+            predicted = -(2.0 * g @ xi + xi @ h @ xi)
+            actual = lin.cost - trial.cost
+            if actual > 0 and np.isfinite(trial.cost):
+                rho = actual / predicted if predicted > 0 else 0.0
+                lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+                nu = 2.0
+                accepted = (trial, delta, actual)
+                break
+            lam *= nu
+            nu *= 2.0
+            if lam > 1e12:
+                break
+        if accepted is None:
+            return lin, True  # no step lowers the cost: a (local) minimum at this resolution
+        old_cost = lin.cost
+        lin, delta, actual = accepted
+        run.note(lin, stage)
+        small_step = all(
+            np.linalg.norm(delta[b * k:b * k + 3]) < 2e-6 and np.linalg.norm(delta[b * k + 3:b * k + 6]) < 2e-4
+            for b in range(len(cost.meshes))
+        )
+        if actual <= ftol * old_cost or small_step:
+            return lin, True
+    return lin, False
+
+
+def _pattern_directions(lin: Linearisation) -> np.ndarray:
+    """Poll directions (rows): the eigenvectors of the Gauss-Newton Hessian ``J^T J``, each
+    scaled so that a unit step raises the quadratic model of the cost by one unit."""
+    h = lin.jacobian.T @ lin.jacobian
+    scale = np.sqrt(np.maximum(np.diag(h), 1e-12 * max(float(np.diag(h).max()), 1e-30)))
+    hs = h / np.outer(scale, scale)  # Jacobi-scaled: conditioning of the eigen-decomposition
+    values, vectors = np.linalg.eigh(hs)
+    values = np.maximum(values, 1e-9 * max(float(values.max()), 1e-30))
+    return (vectors / np.sqrt(values)).T / scale
+
+
+def _pattern_stage(cost: FrameCost, states, run: _Run, options: RegistrationOptions, stage: str, *, final: bool):
+    """Pattern search at one truncation (the KPCA paper's optimiser): poll +/- one step along
+    each direction of the pattern, move to the best improving point and double that step, or
+    halve every step when no poll point improves; stop when every step is below tolerance.
+
+    The pattern is the basis of the local quadratic model (:func:`_pattern_directions`,
+    from one Jacobian per stage): a compass search along the raw parameters stalls in the
+    narrow valleys of the depth and out-of-plane directions.
+    """
+    lin = cost.linearise(states)
+    run.evaluations += 1
+    dirs = _pattern_directions(lin)
+    base = max(math.sqrt(max(lin.cost, 0.0)), 1e-4)
+    steps = np.full(len(dirs), 0.5 * base)
+    tol = (1e-3 if final else 1e-2) * base
+    for _ in range(options.max_iterations * 4):
+        run.check()
+        best = None
+        for i, d in enumerate(dirs):
+            for sign in (1.0, -1.0):
+                delta = _limit_step(sign * steps[i] * d, cost.n_per_bone, options.max_step_rad, options.max_step_mm)
+                trial_states = cost.step(lin.states, delta)
+                if not run.admissible(trial_states):
+                    continue
+                trial = cost.linearise(trial_states, jacobian=False)
+                run.evaluations += 1
+                if trial.cost < lin.cost and (best is None or trial.cost < best[0].cost):
+                    best = (trial, i)
+        if best is not None:
+            lin, i = best
+            steps[i] *= 2.0
+            run.note(lin, stage)
+        else:
+            steps *= 0.5
+            if np.all(steps < tol):
+                return lin, True
+    return lin, False
+
+
+def _depth_search(cost: FrameCost, states, camera, run: _Run, options) -> list:
+    """Biplane: slide each bone along camera 1's line of sight through its centroid (+/-
+    ``depth_search_mm`` in ``depth_step_mm`` steps) and keep the lowest coarse cost. Camera 1
+    hardly sees depth; the other camera sees it as an in-plane offset that can exceed the
+    coarse truncation (20 mm of depth is ~65 px in a typical second view)."""
+    states = list(states)
+    offsets = np.arange(-options.depth_search_mm, options.depth_search_mm + 1e-9, options.depth_step_mm)
+    for b, (state, c) in enumerate(zip(states, cost.centres)):
+        a = state.pose.apply(np.asarray(c, float)[None])[0] - camera.source_position_mm
+        a /= np.linalg.norm(a)
+        best = None
+        for off in offsets:
+            trial = list(states)
+            trial[b] = BoneState(Pose.from_rt(state.pose.rotation, state.pose.translation_mm + off * a), state.scale)
+            value = cost.linearise(trial, jacobian=False).cost
+            run.evaluations += 1
+            if best is None or value < best[0] - 1e-12 or (abs(value - best[0]) <= 1e-12 and abs(off) < abs(best[1])):
+                best = (value, off, trial[b])
+        states[b] = best[2]
+    run.check()
+    return states
+
+
+def _run_schedule(costs: dict, states, truncations, run: _Run, options, method: str, label: str,
+                  inplane_camera=None):
+    converged = True
+    lin = None
+    stage_fn = _lm_stage if method == "lm" else _pattern_stage
+    if inplane_camera is not None and method == "lm":
+        tau = float(truncations[0])
+        basis = _inplane_basis(costs[tau], states, inplane_camera)
+        lin, _ = _lm_stage(costs[tau], states, run, options, f"{method} {label} in-plane trunc {tau:g}px",
+                           final=False, basis=basis)
+        states = lin.states
+    for i, tau in enumerate(truncations):
+        final = i == len(truncations) - 1
+        lin, converged = stage_fn(costs[float(tau)], states, run, options, f"{method} {label} trunc {tau:g}px",
+                                  final=final)
+        states = lin.states
+    return lin, converged
+
+
+# ---------------------------------------------------------------------------------------------
+# Entry point
+# ---------------------------------------------------------------------------------------------
+def _as_named(meshes, init, names):
+    if isinstance(meshes, SurfaceMesh):
+        meshes = {(names[0] if names else meshes.name): meshes}
+    if not isinstance(meshes, Mapping):
+        meshes = dict(zip(names or [m.name for m in meshes], meshes))
+    if isinstance(init, (Pose, BoneState)):
+        init = {next(iter(meshes)): init}
+    if not isinstance(init, Mapping):
+        init = dict(zip(meshes, init))
+    if set(init) != set(meshes):
+        raise ValueError(f"give one initial pose per model: models {sorted(meshes)}, poses {sorted(init)}")
+    if len(meshes) not in (1, 2):
+        raise ValueError(f"register one or two bones at a time, got {len(meshes)}")
+    names = list(meshes)
+    states = [init[n] if isinstance(init[n], BoneState) else BoneState(init[n]) for n in names]
+    return names, [meshes[n] for n in names], states
+
+
+def register_frame(
+    meshes,
+    views,
+    init,
+    *,
+    options: RegistrationOptions | None = None,
+    names: Sequence[str] | None = None,
+    callback: ProgressCallback | None = None,
+    cancel: CancelToken | None = None,
+) -> RegistrationResult:
+    """Register one or two bone (or implant) models to one frame from one or two cameras.
+
+    Parameters
+    ----------
+    meshes : a :class:`~recon.mesh.SurfaceMesh`, a sequence, or a mapping ``name -> mesh``.
+    views : one :class:`~recon.costs.FrameEvidence` or a sequence of them (one per camera;
+        camera 1's frame is the world frame the poses live in).
+    init : initial pose(s): a :class:`~recon.pose.Pose` (or :class:`~recon.costs.BoneState`),
+        a sequence in mesh order, or a mapping by name.
+    options : :class:`RegistrationOptions`.
+    callback, cancel : see :mod:`recon.progress`.
+
+    Raises
+    ------
+    ValueError
+        A view without usable edges, or a model that projects entirely outside every view at
+        its initial pose.
+    recon.progress.Cancelled
+        When ``cancel`` is set; ``exc.partial`` is the best result so far.
+    """
+    options = options or RegistrationOptions()
+    t0 = time.perf_counter()
+    names, mesh_list, states0 = _as_named(meshes, init, names)
+    views = [views] if isinstance(views, FrameEvidence) else list(views)
+    if not 1 <= len(views) <= 2:
+        raise ValueError(f"register with one or two views, got {len(views)}")
+    for v in views:
+        v.require_edges()
+    flags: list[str] = []
+    for name, mesh, state in zip(names, mesh_list, states0):
+        seen = [visible_fraction(mesh, state, v.camera) for v in views]
+        if max(seen) == 0.0:
+            raise ValueError(
+                f"model {name!r} projects entirely outside the image of every view at its initial pose "
+                f"(check --init, the pose convention and the calibration)")
+        if min(seen) < 0.5:
+            flags.append("partly_outside_view")
+    truncations = tuple(float(t) for t in (options.truncations_px or (
+        DEFAULT_TRUNCATIONS_PX if len(views) == 1 else (60.0, *DEFAULT_TRUNCATIONS_PX))))
+    collision = None
+    if len(mesh_list) == 2 and options.weights.collision > 0:
+        collision = CollisionPenalty(mesh_list[0], mesh_list[1], tolerance_mm=options.collision_tolerance_mm)
+    base = FrameCost(mesh_list, views, truncations[0], weights=options.weights,
+                     spacing_px=options.spacing_px, fit_scale=options.fit_scale, collision=collision,
+                     contour=options.contour, edge_offset_px=options.edge_offset_px,
+                     edge_model=options.edge_model, polarity=_polarities(mesh_list, states0, views, options))
+    all_taus = sorted({float(t) for t in (*truncations, *options.refine_truncations_px)}, reverse=True)
+    costs = {tau: base.with_truncation(tau) for tau in all_taus}
+    if options.coarse_edge_model is not None:
+        for tau in all_taus:
+            if tau > truncations[-1]:
+                costs[tau].edge_model = options.coarse_edge_model
+    final_tau = truncations[-1]
+    refine = tuple(options.refine_truncations_px)
+    if float(refine[-1]) != final_tau:
+        refine = (*refine, final_tau)
+    centres = [model_centre(m) for m in mesh_list]
+    run = _Run(names, callback, cancel, centres)
+    run.anchor = [s.pose.apply(c[None])[0] for s, c in zip(states0, centres)]
+    run.max_travel_mm = float(options.max_travel_mm)
+    method = "lm" if options.method in ("lm", "auto") else "pattern"
+    run.method = method
+
+    records: list[StartRecord] = []
+    finals: list[tuple[Linearisation, bool]] = []
+
+    def attempt(label, start_states, schedule, method_=method, inplane=False):
+        cam = views[0].camera if (inplane and options.inplane_first and len(views) == 1) else None
+        before = run.iterations
+        lin, conv = _run_schedule(costs, start_states, schedule, run, options, method_, label, inplane_camera=cam)
+        if float(schedule[-1]) != final_tau:
+            lin = costs[final_tau].linearise(lin.states)
+        records.append(StartRecord(label, run.poses(start_states), run.poses(lin.states), lin.cost,
+                                   run.iterations - before, conv, {n: s.scale for n, s in zip(names, lin.states)}))
+        finals.append((lin, conv))
+        return lin, conv
+
+    starts = options.starts
+    if starts == "grid64":
+        # Zhang: 64 starting rotations at the coarsest truncation, the best few refined.
+        coarse = truncations[0]
+        trial = []
+        for b in range(len(mesh_list)):
+            for label, s in grid64_states(mesh_list[b], states0[b], step_deg=options.grid_step_deg):
+                st = list(states0)
+                st[b] = s
+                lin, _ = _run_schedule(costs, st, (coarse,), run, options, method, label)
+                trial.append((lin.cost, label, lin.states))
+        trial.sort(key=lambda t: t[0])
+        for _, label, st in trial[:max(1, options.grid_keep)]:
+            attempt(label, st, truncations[1:] or (final_tau,))
+    else:
+        start = states0
+        if len(views) > 1 and options.depth_search_mm > 0:
+            start = _depth_search(costs[truncations[0]], states0, views[0].camera, run, options)
+        attempt("given", start, truncations, inplane=True)
+        best_lin = finals[0][0]
+        extra: list[tuple[str, list]] = []
+        want_mirror = starts == "mirror" or (starts == "auto" and len(views) == 1)
+        if starts == "auto" and options.tilt_deg > 0:
+            for b in range(len(mesh_list)):
+                for label, s in tilted_states(mesh_list[b], best_lin.states[b], views[0].camera,
+                                              tilt_deg=options.tilt_deg):
+                    st = list(best_lin.states)
+                    st[b] = s
+                    extra.append((f"{names[b]} {label}", st))
+        if want_mirror:
+            for b in range(len(mesh_list)):
+                for label, s in mirror_states(mesh_list[b], best_lin.states[b], views[0].camera,
+                                              max_angle_deg=options.mirror_max_deg):
+                    st = list(best_lin.states)
+                    st[b] = s
+                    extra.append((f"{names[b]} {label}", st))
+        if not isinstance(starts, str) and int(starts) > 0:
+            rng = np.random.default_rng(options.seed)
+            for b in range(len(mesh_list)):
+                for label, s in perturbed_states(mesh_list[b], states0[b], int(starts), deg=options.perturb_deg,
+                                                 mm=options.perturb_mm, rng=rng):
+                    st = list(states0)
+                    st[b] = s
+                    extra.append((f"{names[b]} {label}", st))
+        for label, st in extra:
+            attempt(label, st, refine)
+
+    best = int(np.argmin([lin.cost for lin, _ in finals]))
+    lin, converged = finals[best]
+    if options.method == "auto" and not converged:
+        before = run.iterations
+        pat_lin, pat_conv = _run_schedule(costs, lin.states, (final_tau,), run, options, "pattern", "polish")
+        records.append(StartRecord("pattern polish", run.poses(lin.states), run.poses(pat_lin.states),
+                                   pat_lin.cost, run.iterations - before, pat_conv))
+        finals.append((pat_lin, pat_conv))
+        if pat_lin.cost < lin.cost:
+            best, lin, converged = len(finals) - 1, pat_lin, pat_conv
+
+    # the final linearisation with the Jacobian (pattern search does not keep one)
+    lin = costs[final_tau].linearise(lin.states)
+    run.evaluations += 1
+    result = _finish(lin, costs[final_tau], names, mesh_list, views, options, run, records, best, converged,
+                     flags, time.perf_counter() - t0)
+    return result
+
+
+def _polarities(meshes, states, views, options) -> list[int]:
+    if options.polarity != "auto":
+        if options.polarity not in (-1, 0, 1):
+            raise ValueError(f"polarity must be 'auto', -1, 0 or +1, got {options.polarity!r}")
+        return [int(options.polarity)] * len(views)
+    out = []
+    for v in views:
+        if not v.has_subpixel:
+            out.append(0)
+            continue
+        uv_all, outward_all = [], []
+        for mesh, state in zip(meshes, states):
+            smp = contour_sample(mesh, state, v.camera, options.spacing_px, contour="outer")
+            uv, _ = project_with_jacobian(smp.points_model, state, model_centre(mesh), v.camera)
+            uv_all.append(uv)
+            outward_all.append(smp.outward_px)
+        out.append(edge_polarity(np.concatenate(uv_all), np.concatenate(outward_all), v))
+    return out
+
+
+def _finish(lin: Linearisation, cost: FrameCost, names, meshes, views, options, run: _Run, records, best,
+            converged, flags, seconds) -> RegistrationResult:
+    k = cost.n_per_bone
+    jac, res = lin.jacobian, lin.residuals
+    informative = np.any(jac != 0, axis=1)
+    m = int(informative.sum())
+    p = cost.n_params
+    std_local, std_jts, covariance = {}, {}, {}
+    if m > p:
+        s2 = float(res[informative] @ res[informative]) / (m - p)
+        jtj = jac[informative].T @ jac[informative]
+        try:
+            cov = np.linalg.pinv(jtj) * s2
+        except np.linalg.LinAlgError:
+            cov = np.full((p, p), np.nan)
+        for b, name in enumerate(names):
+            c = cov[b * k:(b + 1) * k, b * k:(b + 1) * k]
+            covariance[name] = c
+            sd = np.sqrt(np.maximum(np.diag(c), 0.0))
+            d = {dof: float(np.degrees(v) if dof.endswith("deg") else v) for dof, v in zip(_LOCAL_DOFS, sd[:6])}
+            if k == 7:
+                d["scale"] = float(sd[6])
+            std_local[name] = d
+            g = _jts_jacobian(lin.states[b], cost.centres[b], k)
+            cj = g @ c @ g.T
+            std_jts[name] = {dof: float(v) for dof, v in zip(_JT_DOFS, np.sqrt(np.maximum(np.diag(cj), 0.0)))}
+    # inliers per bone and view
+    inliers = {}
+    tau = cost.truncation_px
+    for (b, v), sample in lin.points.items():
+        key = f"{names[b]}/{views[v].camera.name or f'cam{v + 1}'}"
+        if len(sample) == 0:
+            inliers[key] = 0.0
+            continue
+        uv, _ = project_with_jacobian(sample.points_model, lin.states[b], cost.centres[b], views[v].camera)
+        uv = uv - cost.edge_offset_px * sample.outward_px
+        d = sample_map(views[v].distance_map(tau), uv, outside=tau)
+        inliers[key] = float(np.mean(np.nan_to_num(d, nan=tau) < tau))
+    if not converged:
+        flags.append("not_converged")
+    if any(f < options.min_inlier_fraction for f in inliers.values()):
+        flags.append("poor_fit")
+    # another start reached a clearly different pose at nearly the same cost: ambiguous
+    for i, rec in enumerate(records):
+        if i == best or not np.isfinite(rec.cost):
+            continue
+        if rec.cost <= lin.cost * 1.05:
+            if any(pose_distance(rec.poses[n], lin.states[j].pose)[1] > 3.0 for j, n in enumerate(names)):
+                flags.append("ambiguous_mirror")
+                break
+    scales = {n: float(s.scale) for n, s in zip(names, lin.states)} if options.fit_scale else None
+    return RegistrationResult(
+        poses=run.poses(lin.states), cost=lin.cost, terms=dict(lin.terms), iterations=run.iterations,
+        seconds=seconds, converged=bool(converged), method=run.method if options.method != "auto" else "auto",
+        scales=scales, std_local=std_local, std_jts=std_jts, covariance=covariance, inlier_fraction=inliers,
+        starts=records, best_start=best, flags=sorted(set(flags)), evaluations=run.evaluations,
+        centres_mm={n: np.asarray(c).tolist() for n, c in zip(names, cost.centres)},
+    )
+
+
+def _jts_jacobian(state: BoneState, centre, k: int) -> np.ndarray:
+    """d(JointTrack parameters)/d(local parameters) by central differences (6 x k)."""
+    from .costs import apply_step
+
+    g = np.zeros((6, k))
+    for q in range(k):
+        h = 1e-6 if q < 3 else (1e-4 if q < 6 else 1e-6)
+        d = np.zeros(k)
+        d[q] = h
+        plus = apply_step(state, d, centre).pose.as_jt_euler312()
+        minus = apply_step(state, -d, centre).pose.as_jt_euler312()
+        diff = plus - minus
+        diff[3:] = (diff[3:] + 180.0) % 360.0 - 180.0
+        g[:, q] = diff / (2 * h)
+    return g
