@@ -119,7 +119,8 @@ def _bench_scene(mesh: SurfaceMesh, width: int, height: int) -> tuple[Pose, Came
     return pose, camera
 
 
-def _time_ms(fn, runs: int) -> np.ndarray:
+def time_ms(fn, runs: int) -> np.ndarray:
+    """Wall-clock times (ms) of ``runs`` calls of ``fn``."""
     times = np.empty(runs)
     for k in range(runs):
         t0 = time.perf_counter()
@@ -169,17 +170,11 @@ def bench_render(runs: int = 20, width: int = 640, height: int = 480, use_popula
         fn()
     warmup_s = time.perf_counter() - t0
     for fn in tasks.values():
-        _time_ms(fn, 3)
+        time_ms(fn, 3)
 
     results = {}
     for name, fn in tasks.items():
-        t = _time_ms(fn, runs)
-        target = RENDER_TARGETS_MS[name]
-        median = float(np.median(t))
-        results[name] = {
-            "median_ms": median, "p90_ms": float(np.percentile(t, 90)), "min_ms": float(t.min()),
-            "target_ms": target, "meets_target": bool(median <= target),
-        }
+        results[name] = timing_stats(time_ms(fn, runs), RENDER_TARGETS_MS[name])
     mask = render.silhouette_mask(mesh, pose, camera)
     contour = render.occluding_contour(mesh, pose, camera)
     return {
@@ -227,6 +222,13 @@ def results_table(report: dict, header: list[str], first_column: str = "operatio
         lines.append(f"{name:<20}{r['median_ms']:>11.3f}{r['p90_ms']:>10.3f}{r['min_ms']:>10.3f}{target:>11}  {ok}")
     lines += ["", ", ".join(f"{k} {v}" for k, v in report["library_versions"].items())]
     return "\n".join(lines)
+
+
+def timing_stats(times_ms: np.ndarray, target_ms: float | None) -> dict:
+    """One row of a benchmark's ``results``: median, p90, min (ms) and the target check (None: not gated)."""
+    median = float(np.median(times_ms))
+    return {"median_ms": median, "p90_ms": float(np.percentile(times_ms, 90)), "min_ms": float(np.min(times_ms)),
+            "target_ms": target_ms, "meets_target": None if target_ms is None else bool(median <= target_ms)}
 
 
 def write_report(report: dict, path) -> Path:

@@ -89,17 +89,11 @@ def build_bench_study(folder: Path, n_frames: int = 600, width: int = 640, heigh
     return study
 
 
-def _stats(times_ms: np.ndarray, target) -> dict:
-    median = float(np.median(times_ms))
-    return {"median_ms": median, "p90_ms": float(np.percentile(times_ms, 90)), "min_ms": float(times_ms.min()),
-            "target_ms": target, "meets_target": None if target is None else bool(median <= target)}
-
-
 def bench_session(runs: int = 20, n_frames: int = 600, workdir: Path | None = None) -> dict:
     """Time the study store; returns a JSON-ready report (see the module notes)."""
     from recon.pose import Pose
 
-    from .bench import _versions
+    from .bench import _versions, time_ms, timing_stats
     from .exports import export
     from .store import Study
 
@@ -115,17 +109,9 @@ def bench_session(runs: int = 20, n_frames: int = 600, workdir: Path | None = No
         study.close()
         results = {}
 
-        def timed(fn, n):
-            out = np.empty(n)
-            for k in range(n):
-                t = time.perf_counter()
-                fn()
-                out[k] = (time.perf_counter() - t) * 1e3
-            return out
-
         Study.open(folder).close()  # warm the page cache, as a reopened study would be
-        results["open_study"] = _stats(timed(lambda: Study.open(folder).close(), runs), SESSION_TARGETS_MS["open_study"])
-        results["open_study_quick"] = _stats(timed(lambda: Study.open(folder, verify="quick").close(), runs),
+        results["open_study"] = timing_stats(time_ms(lambda: Study.open(folder).close(), runs), SESSION_TARGETS_MS["open_study"])
+        results["open_study_quick"] = timing_stats(time_ms(lambda: Study.open(folder, verify="quick").close(), runs),
                                              SESSION_TARGETS_MS["open_study_quick"])
         study = Study.open(folder, verify="none")
         rng = np.random.default_rng(1)
@@ -135,13 +121,13 @@ def bench_session(runs: int = 20, n_frames: int = 600, workdir: Path | None = No
             i = next(counter)
             study.save_pose(i % n_frames, "femur", Pose.from_jt_euler312(*rng.normal(size=6)), "seed")
 
-        timed(save, 5)
-        results["save_pose"] = _stats(timed(save, max(runs, 50)), SESSION_TARGETS_MS["save_pose"])
+        time_ms(save, 5)
+        results["save_pose"] = timing_stats(time_ms(save, max(runs, 50)), SESSION_TARGETS_MS["save_pose"])
         study.accept(range(n_frames), "femur")  # re-accept what the saves revoked
         for fmt in ("csv", "json", "tra"):
             out = tmp / f"export.{fmt}"
             export(study, fmt, out)
-            results[f"export_{fmt}"] = _stats(timed(lambda: export(study, fmt, out), runs),
+            results[f"export_{fmt}"] = timing_stats(time_ms(lambda: export(study, fmt, out), runs),
                                               SESSION_TARGETS_MS[f"export_{fmt}"])
         rows = sum(1 for _ in open(tmp / "export.csv")) - 1
 
@@ -150,7 +136,7 @@ def bench_session(runs: int = 20, n_frames: int = 600, workdir: Path | None = No
 
         for _ in range(max(runs, 20)):
             save()
-        results["undo"] = _stats(timed(undo_redo, max(runs, 20)), SESSION_TARGETS_MS["undo"])
+        results["undo"] = timing_stats(time_ms(undo_redo, max(runs, 20)), SESSION_TARGETS_MS["undo"])
         db_bytes = (folder / "study.sqlite").stat().st_size
         n_events = study.conn.execute("SELECT count(*) FROM events").fetchone()[0]
         study.close()
