@@ -22,6 +22,8 @@ Terms
     are rejected as mismatches. Each kept pair gives the two residuals
     ``(projected - edge) / tau``; an outline point without a kept pair costs the maximum
     (a constant 1, so that losing matches never lowers the cost). Normalised like "edge".
+With two bones, outline points hidden behind the other bone's silhouette are left out of
+the edge term (see ``occlusion`` in :class:`FrameCost`).
 ``"collision"`` -- for two bones, a cheap interpenetration penalty: a subset of each mesh's
     vertices is carried into the other mesh's frame and its signed distance approximated by
     ``n . (q - p)`` with ``p`` the nearest vertex of the other mesh and ``n`` its (area
@@ -447,11 +449,21 @@ def _box_corners(mesh: SurfaceMesh) -> np.ndarray:
 
 
 def _cached_mask(cache: dict, mesh, rigid_pose: Pose, camera: Camera, points_px, tolerance_px: float = 0.5):
+    """The cached silhouette mask when the projection has moved by less than ``tolerance_px``, or
+    has moved (nearly) rigidly in the image -- then the mask is reused shifted by whole pixels,
+    as long as the remaining error stays below 0.75 px (the outline test has 1.5 px of margin)."""
     corners = camera.project(rigid_pose.apply(_box_corners(mesh)))
     hit = cache.get("mask")
-    if hit is not None and np.all(np.isfinite(corners)) and np.max(np.abs(corners - hit[0])) < tolerance_px:
-        cache["hits"] = cache.get("hits", 0) + 1
-        return hit[1]
+    if hit is not None and np.all(np.isfinite(corners)):
+        moved = corners - hit[0]
+        if np.max(np.abs(moved)) < tolerance_px:
+            cache["hits"] = cache.get("hits", 0) + 1
+            return hit[1]
+        shift = np.rint(moved.mean(axis=0))
+        if np.max(np.abs(moved - shift)) < 0.75:
+            cache["shifted"] = cache.get("shifted", 0) + 1
+            mask, x0, y0 = hit[1]
+            return mask, x0 + int(shift[0]), y0 + int(shift[1])
     out = _cropped_mask(mesh, rigid_pose, camera, points_px)
     cache["mask"] = (corners, out)
     cache["renders"] = cache.get("renders", 0) + 1
@@ -979,13 +991,17 @@ class FrameCost:
     polarity : +1 (models darker than their surroundings, as metal and bone are in
         fluoroscopy), -1 (brighter) or 0 (either), or one value per view: oriented matching of
         the line edge model (see :func:`edge_line_residuals`).
+    occlusion : two bones: outline points of one bone that fall inside the other bone's
+        silhouette are left out of the edge term (metal over metal shows no edge there; the
+        group is averaged over its visible points). Ignored when more than 80 % is hidden.
     """
 
     def __init__(self, meshes: Sequence[SurfaceMesh], views: Sequence[FrameEvidence], truncation_px: float, *,
                  weights: CostWeights = CostWeights(), spacing_px: float = 2.0, fit_scale: bool = False,
                  collision: CollisionPenalty | None = None, reject_sigma: float | None = 3.0,
                  contour: str = "outer", edge_offset_px: float = 0.0, edge_model: str = "auto",
-                 polarity=0):
+                 polarity=0, occlusion: bool = True):
+        self.occlusion = bool(occlusion)
         pol = list(polarity) if isinstance(polarity, (list, tuple)) else [polarity] * len(views)
         if len(pol) != len(views) or any(p not in (-1, 0, 1) for p in pol):
             raise ValueError(f"polarity must be -1, 0 or +1 (or one per view), got {polarity!r}")
@@ -1040,9 +1056,33 @@ class FrameCost:
         for b, (mesh, state) in enumerate(zip(self.meshes, states)):
             for v, ev in enumerate(self.views):
                 points[b, v] = contour_sample(mesh, state, ev.camera, self.spacing_px, contour=self.contour,
-                                              classify=self.edge_offset_px != 0.0 or self.polarity[v] != 0,
+                                              classify=(self.edge_offset_px != 0.0 or self.polarity[v] != 0
+                                                        or (self.occlusion and len(self.meshes) == 2)),
                                               mask_cache=self._mask_caches.setdefault((b, v), {}))
         return self._evaluate(states, points, None, jacobian)
+
+    def _edge_residuals(self, uv, juv, ev, tau, norm, outward, v):
+        if self.edge_model == "line":
+            return edge_line_residuals(uv, juv, ev, tau, normaliser=norm, outward=outward, polarity=self.polarity[v])
+        return edge_distance_residuals(uv, juv, ev, tau, normaliser=norm)
+
+    def _occluded(self, b: int, v: int, uv) -> np.ndarray | None:
+        """Two bones: which of bone ``b``'s points lie inside the other bone's silhouette in view
+        ``v`` (``None`` when occlusion is off, nothing is hidden, or almost everything is)."""
+        if not self.occlusion or len(self.meshes) != 2:
+            return None
+        hit = self._mask_caches.get((1 - b, v), {}).get("mask")
+        if hit is None:
+            return None
+        mask, x0, y0 = hit[1]
+        ij = np.rint(np.nan_to_num(np.asarray(uv), nan=-1e9) - [x0, y0]).astype(np.int64)
+        h, w = mask.shape
+        ok = (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < w) & (ij[:, 1] < h)
+        hidden = np.zeros(len(ij), bool)
+        hidden[ok] = mask[ij[ok, 1], ij[ok, 0]]
+        if not hidden.any() or hidden.mean() > 0.8:
+            return None
+        return hidden
 
     def _evaluate(self, states, points, frozen_matches, jacobian: bool, param_map=None) -> Linearisation:
         w = self.weights
@@ -1065,11 +1105,18 @@ class FrameCost:
             juv = juv[:, :, :k] if jacobian else None
             group_norm = math.sqrt(n * self.n_groups)
             if w.edge > 0:
-                if self.edge_model == "line":
-                    r, j = edge_line_residuals(uv, juv, ev, tau, normaliser=group_norm, outward=sample.outward_px,
-                                               polarity=self.polarity[v])
+                hidden = self._occluded(b, v, uv) if len(pts) else None
+                if hidden is not None:
+                    seen = ~hidden
+                    r = np.zeros(len(pts))
+                    j = np.zeros((len(pts), k)) if jacobian else None
+                    rv, jv = self._edge_residuals(uv[seen], None if juv is None else juv[seen], ev, tau,
+                                                  math.sqrt(int(seen.sum()) * self.n_groups), sample.outward_px[seen], v)
+                    r[seen] = rv
+                    if jacobian:
+                        j[seen] = jv
                 else:
-                    r, j = edge_distance_residuals(uv, juv, ev, tau, normaliser=group_norm)
+                    r, j = self._edge_residuals(uv, juv, ev, tau, group_norm, sample.outward_px, v)
                 if len(pts) == 0:  # no contour in this view: the maximum cost
                     r, j = np.array([1.0 / math.sqrt(self.n_groups)]), (np.zeros((1, k)) if jacobian else None)
                 sw = math.sqrt(w.edge)

@@ -30,7 +30,10 @@ Starts (``options.starts``)
 (:func:`tilted_states`) and, single-plane only, the out-of-plane "mirror" of the
 result (see :func:`mirror_states`) -- near-symmetric implants such as femoral components
 have a second minimum where the out-of-plane tilt is flipped, ~10-15 deg away. ``"single"``:
-only the given start. ``"mirror"``: always add the mirrors. ``"grid64"``: Zhang's 64
+only the given start. ``"mirror"``: also the camera-1 mirrors of the *given start*, each
+through the whole schedule (for starts from a single-plane estimate whose out-of-plane
+rotation may be flipped, e.g. to begin a biplane registration), then the mirrors of the
+best result. ``"grid64"``: Zhang's 64
 starting rotations (a 4 x 4 x 4 grid of offsets about the camera axes, +/- 1.5 steps of
 ``grid_step_deg``) run at the coarsest truncation, then the best few refined. An ``int``
 ``n``: ``n`` extra random perturbations (``perturb_deg``, ``perturb_mm``, seeded).
@@ -113,6 +116,8 @@ class RegistrationOptions:
         the in-plane DOFs (rotation about the line of sight, translation across it), as
         Fregly orders the search, so that an in-plane offset is not absorbed by out-of-plane
         rotation.
+    occlusion : two bones: leave out outline points hidden behind the other bone (see
+        :class:`recon.costs.FrameCost`).
     min_inlier_fraction : flag "poor_fit" when fewer contour samples end within the final
         truncation of an edge (per bone and view).
     collision_tolerance_mm : penetration allowed before the collision term acts.
@@ -134,11 +139,12 @@ class RegistrationOptions:
     polarity: str | int = 1
     coarse_edge_model: str | None = None
     inplane_first: bool = True
+    occlusion: bool = True
     fit_scale: bool = False
     max_iterations: int = 40
     starts: str | int = "auto"
     refine_truncations_px: tuple = (10.0, 5.0)
-    mirror_max_deg: float = 40.0
+    mirror_max_deg: float = 60.0
     tilt_deg: float = 5.0
     grid_step_deg: float = 10.0
     grid_keep: int = 3
@@ -437,6 +443,8 @@ def _lm_stage(cost: FrameCost, states, run: _Run, options: RegistrationOptions, 
         diag = np.maximum(diag, floor)
         accepted = None
         for _inner in range(6):
+            if _inner:
+                run.check()
             try:
                 xi = np.linalg.solve(h + lam * np.diag(diag), -g)
             except np.linalg.LinAlgError:
@@ -543,6 +551,7 @@ def _depth_search(cost: FrameCost, states, camera, run: _Run, options) -> list:
         a /= np.linalg.norm(a)
         best = None
         for off in offsets:
+            run.check()
             trial = list(states)
             trial[b] = BoneState(Pose.from_rt(state.pose.rotation, state.pose.translation_mm + off * a), state.scale)
             value = cost.linearise(trial, jacobian=False).cost
@@ -649,7 +658,8 @@ def register_frame(
     base = FrameCost(mesh_list, views, truncations[0], weights=options.weights,
                      spacing_px=options.spacing_px, fit_scale=options.fit_scale, collision=collision,
                      contour=options.contour, edge_offset_px=options.edge_offset_px,
-                     edge_model=options.edge_model, polarity=_polarities(mesh_list, states0, views, options))
+                     edge_model=options.edge_model, polarity=_polarities(mesh_list, states0, views, options),
+                     occlusion=options.occlusion)
     all_taus = sorted({float(t) for t in (*truncations, *options.refine_truncations_px)}, reverse=True)
     costs = {tau: base.with_truncation(tau) for tau in all_taus}
     if options.coarse_edge_model is not None:
@@ -696,11 +706,20 @@ def register_frame(
         for _, label, st in trial[:max(1, options.grid_keep)]:
             attempt(label, st, truncations[1:] or (final_tau,))
     else:
-        start = states0
-        if len(views) > 1 and options.depth_search_mm > 0:
-            start = _depth_search(costs[truncations[0]], states0, views[0].camera, run, options)
-        attempt("given", start, truncations, inplane=True)
-        best_lin = finals[0][0]
+        def attempt_full(label, states):
+            if len(views) > 1 and options.depth_search_mm > 0:
+                states = _depth_search(costs[truncations[0]], states, views[0].camera, run, options)
+            attempt(label, states, truncations, inplane=True)
+
+        attempt_full("given", states0)
+        if starts == "mirror":
+            for b in range(len(mesh_list)):
+                for label, s in mirror_states(mesh_list[b], states0[b], views[0].camera,
+                                              max_angle_deg=options.mirror_max_deg):
+                    st = list(states0)
+                    st[b] = s
+                    attempt_full(f"{names[b]} start {label}", st)
+        best_lin = min(finals, key=lambda f: f[0].cost)[0]
         extra: list[tuple[str, list]] = []
         want_mirror = starts == "mirror" or (starts == "auto" and len(views) == 1)
         if starts == "auto" and options.tilt_deg > 0:

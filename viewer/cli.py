@@ -241,6 +241,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_bench)
     from sessions.session_cli import add_session_parser
     add_session_parser(sub)
+    from sessions.register_cmd import add_register_parser
+    add_register_parser(sub)
     return parser
 
 
