@@ -4,32 +4,45 @@ Every term is a vector of residuals with an analytic Jacobian, so that it can be
 alone or in a weighted sum by :func:`scipy.optimize.least_squares` (see
 :meth:`FrameCost.least_squares_problem`) or by :mod:`recon.register`'s own
 Levenberg-Marquardt loop. ``cost = sum(residuals ** 2)``; each term is normalised so that
-its cost is dimensionless and about 0 for a perfect fit, 1 when nothing matches.
+its cost is dimensionless, about 0 for a perfect fit and 1 when nothing matches.
+
+Model points
+------------
+Points are sampled every ``spacing_px`` of projected length along the occluding contour of
+each model in each camera (:func:`contour_sample`, from :func:`recon.render.occluding_contour`).
+``contour="outer"`` keeps only the silhouette's outline (metal implants show no internal
+contours: the metal saturates); ``"all"`` keeps the internal contours too (bones). Outline
+points know their outward image direction, which the edge polarity and the edge-bias
+offset use.
 
 Terms
 -----
-``"edge"`` -- edge distance (Fregly et al.): the distance-map value of the image edges at
-    points sampled along the projected occluding contour of each model, truncated at
-    ``truncation_px`` and divided by it, averaged over the points of each (bone, view)
-    group and over the groups: ``cost = mean_g mean_i (min(d_i, tau) / tau)^2``. Points
-    outside the image or behind the source cost the maximum (1). The gradient comes from
-    the bilinear interpolant of the distance map (:func:`recon.features.sample_map`) times
-    the analytic derivative of the projection.
+``"edge"`` -- edge distance (Fregly et al.), truncated at ``tau = truncation_px`` and divided
+    by it, averaged over the points of each (bone, view) group and over the groups:
+    ``cost = mean_g mean_i (min(|d_i|, tau) / tau)^2``. Two edge models:
+    ``"line"`` (default when the evidence has sub-pixel edges): ``d`` is the signed distance
+    to the tangent line of the nearest edge pixel's sub-pixel edge (:func:`edge_line_residuals`),
+    with edge polarity (an outline point does not match an edge whose gradient points the
+    wrong way); ``"distance"``: ``d`` is the bilinear distance-map value
+    (:func:`edge_distance_residuals`). Points outside the image or behind the source cost
+    the maximum. The edge-bias correction compares outline points with the image
+    ``edge_offset_px`` inside the outline.
 ``"matched"`` -- one-to-one matched residuals (Zhang et al. 2023, section 2.3): every image
-    edge point within ``truncation_px`` of the projected outline is matched to its nearest
-    outline point; of several edge points matched to one outline point only the closest is
-    kept (one-to-one); pairs further apart than ``reject_sigma`` times the RMS pair distance
+    edge point within ``tau`` of the projected outline is matched to its nearest outline
+    point; of several edge points matched to one outline point only the closest is kept
+    (one-to-one); pairs further apart than ``reject_sigma`` (3) times the RMS pair distance
     are rejected as mismatches. Each kept pair gives the two residuals
-    ``(projected - edge) / tau``; an outline point without a kept pair costs the maximum
-    (a constant 1, so that losing matches never lowers the cost). Normalised like "edge".
-With two bones, outline points hidden behind the other bone's silhouette are left out of
-the edge term (see ``occlusion`` in :class:`FrameCost`).
+    ``(projected - edge) / tau``; an outline point without a kept pair costs the maximum (a
+    constant 1, so that losing matches never lowers the cost). Normalised like "edge".
 ``"collision"`` -- for two bones, a cheap interpenetration penalty: a subset of each mesh's
     vertices is carried into the other mesh's frame and its signed distance approximated by
     ``n . (q - p)`` with ``p`` the nearest vertex of the other mesh and ``n`` its (area
     weighted) vertex normal; penetration depths beyond ``tolerance_mm`` are residuals in mm,
     divided by ``sqrt`` of the number of tested vertices. It is not the KPCA paper's
     collision score (its eq. 18 / Algorithm 2), which is a later item.
+
+With two bones, outline points hidden behind the other bone's silhouette are also left out
+of the edge term (``occlusion`` in :class:`FrameCost`).
 
 Pose parameters
 ---------------
@@ -46,14 +59,19 @@ Per-frame evidence
 ------------------
 :class:`FrameEvidence` holds what is computed once per frame and camera: the edge map, the
 ignore mask, distance maps truncated at 20/10/5 px (others on demand), the nearest-edge
-map and the edge pixel list. Build it with :func:`frame_evidence` (from an image) or
-:meth:`FrameEvidence.from_edges`.
+map, the edge pixel list and the edges' sub-pixel positions and normals. Build it with
+:func:`frame_evidence` (from an image, ~45 ms at 1024x1024) or :meth:`FrameEvidence.from_edges`.
+
+Speed (2 cores): one evaluation of the edge term with its Jacobian costs ~0.3 ms for a 12k-face
+implant in one 1024x1024 view, ~1.5 ms for a 73k-face model in two views (the silhouette mask
+that classifies the outline is reused while the projection moves by less than a pixel; a fresh
+mask costs 1.5 ms / 6 ms per view for these models).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
 import cv2
@@ -1084,7 +1102,7 @@ class FrameCost:
             return None
         return hidden
 
-    def _evaluate(self, states, points, frozen_matches, jacobian: bool, param_map=None) -> Linearisation:
+    def _evaluate(self, states, points, frozen_matches, jacobian: bool) -> Linearisation:
         w = self.weights
         tau = self.truncation_px
         blocks_r, blocks_j = [], []

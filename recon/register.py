@@ -1,19 +1,32 @@
 """Registration of one frame: the poses of one or two bones seen by one or two cameras.
 
-:func:`register_frame` minimises a :class:`recon.costs.FrameCost` (edge distance and/or
-Zhang's one-to-one matched residuals, plus a collision penalty for two bones) over the
-local pose parameters of every bone jointly (rotation vector about the camera-1 axes
-through the bone's centroid, centroid translation in mm, optionally Zhang's isotropic
-scale factor), coarse to fine over the truncation schedule (20 -> 10 -> 5 px by default),
-from several starts, and keeps the lowest final cost.
+:func:`register_frame` minimises a :class:`recon.costs.FrameCost` (by default the edge term:
+distance of the projected silhouette outline to the sub-pixel image edge lines, with edge
+polarity, an edge-bias offset and truncation; optionally Zhang's one-to-one matched
+residuals; for two bones a collision penalty and mutual occlusion) over the local pose
+parameters of every bone jointly -- rotation vector about the camera-1 axes through the
+bone's centroid, centroid translation in mm, optionally Zhang's isotropic scale factor --
+coarse to fine over the truncation schedule, from several starts, and keeps the start with
+the lowest final cost.
+
+Schedule of one start
+---------------------
+1. Two views: a 1-D search of each bone's depth along camera 1's line of sight
+   (``depth_search_mm``), because the depth camera 1 cannot see is an in-plane offset of
+   tens of pixels in camera 2.
+2. One view: an LM stage in the in-plane DOFs only (rotation about the line of sight,
+   translation across it; Fregly orders his search the same way), so that an in-plane
+   offset is not absorbed by out-of-plane rotation.
+3. LM (or pattern search) at each truncation of ``truncations_px``: (20, 10, 5) px for one
+   view, (60, 20, 10, 5) px for two.
 
 Optimisers (``options.method``)
 -------------------------------
 ``"lm"``
     Levenberg-Marquardt with Marquardt's diagonal scaling on the analytic Jacobian. Every
-    iteration re-extracts the occluding contours (and re-matches the one-to-one pairs) at
-    the current estimate, so the objective is always the true one; a trial step is kept
-    only if it lowers the cost.
+    evaluation re-extracts the occluding contours (and re-matches the one-to-one pairs) at
+    the pose evaluated, so the objective is always the true one; a trial step is kept only
+    if it lowers the cost.
 ``"pattern"``
     A pattern search on the same cost, as in the KPCA paper: poll +/- one step along each
     pattern direction, move to the best improving poll point and double that step, else
@@ -24,25 +37,28 @@ Optimisers (``options.method``)
     ``"lm"``; when LM did not converge, a pattern search is run from its result and the
     lower cost kept.
 
+Fregly's univariate cubic-fit search is not implemented yet.
+
 Starts (``options.starts``)
 ---------------------------
 ``"auto"``: the given start, then from its result four out-of-plane tilts
-(:func:`tilted_states`) and, single-plane only, the out-of-plane "mirror" of the
-result (see :func:`mirror_states`) -- near-symmetric implants such as femoral components
-have a second minimum where the out-of-plane tilt is flipped, ~10-15 deg away. ``"single"``:
-only the given start. ``"mirror"``: also the camera-1 mirrors of the *given start*, each
-through the whole schedule (for starts from a single-plane estimate whose out-of-plane
-rotation may be flipped, e.g. to begin a biplane registration), then the mirrors of the
-best result. ``"grid64"``: Zhang's 64
-starting rotations (a 4 x 4 x 4 grid of offsets about the camera axes, +/- 1.5 steps of
-``grid_step_deg``) run at the coarsest truncation, then the best few refined. An ``int``
-``n``: ``n`` extra random perturbations (``perturb_deg``, ``perturb_mm``, seeded).
-Every start tried is reported in :attr:`RegistrationResult.starts`.
+(:func:`tilted_states`) and, single-plane only, the out-of-plane "mirrors" of the result
+(:func:`mirror_states`): near-symmetric implants such as femoral components have a second
+minimum where the out-of-plane tilt is flipped, ~10-15 deg away. ``"single"``: only the
+given start. ``"mirror"``: also the camera-1 mirrors of the *given start*, each through the
+whole schedule (for starts from a single-plane estimate whose out-of-plane rotation may be
+flipped, e.g. to begin a biplane registration), then the mirrors of the best result.
+``"grid64"``: Zhang's 64 starting rotations (a 4 x 4 x 4 grid of offsets about the camera
+axes, +/- 0.5 and 1.5 steps of ``grid_step_deg``) run at the coarsest truncation, then the
+best ``grid_keep`` refined. An ``int`` ``n``: ``n`` extra random perturbations of the given
+start (``perturb_deg``, ``perturb_mm``, seeded). Every start tried is reported in
+:attr:`RegistrationResult.starts`.
 
-Progress and cancellation follow :mod:`recon.progress`: ``callback(Progress)`` after
-every iteration, and a set :class:`~recon.progress.CancelToken` raises
-:class:`~recon.progress.Cancelled` whose ``partial`` is the best result so far (marked
-``cancelled``).
+Progress and cancellation follow :mod:`recon.progress`: ``callback(Progress)`` after every
+accepted iteration (``Progress.iteration`` counts all stages and starts), and a set
+:class:`~recon.progress.CancelToken` -- checked before every iteration, between trial steps
+and during the depth search -- raises :class:`~recon.progress.Cancelled` whose ``partial``
+is the best result so far (``cancelled=True``).
 
 Uncertainty
 -----------
@@ -52,6 +68,13 @@ Zhang's precision. It ignores the correlation between neighbouring contour sampl
 it is optimistic; use it to compare frames and DOFs. Reported per bone and DOF in mm and
 deg, both for the local parameters (rotations about the camera-1 axes through the
 centroid, centroid translation along them) and for the JointTrack parameters.
+
+Flags
+-----
+``RegistrationResult.flags`` lists reasons to review a result: ``"not_converged"``,
+``"poor_fit"`` (fewer than ``min_inlier_fraction`` of a bone's outline points within the
+final truncation of an edge in some view), ``"ambiguous_mirror"`` (another start reached a
+pose more than 3 deg away at a cost within 5 %), ``"partly_outside_view"``.
 """
 
 from __future__ import annotations
@@ -59,19 +82,19 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .costs import (
-    contour_sample, edge_polarity, project_with_jacobian, DEFAULT_TRUNCATIONS_PX, BoneState, CollisionPenalty, CostWeights, FrameCost, FrameEvidence, Linearisation,
-    model_centre, visible_fraction,
+    DEFAULT_TRUNCATIONS_PX, BoneState, CollisionPenalty, CostWeights, FrameCost, FrameEvidence, Linearisation,
+    contour_sample, edge_polarity, model_centre, project_with_jacobian, visible_fraction,
 )
 from .features import sample_map
 from .mesh import SurfaceMesh
 from .pose import Pose, pose_distance
-from .progress import Cancelled, CancelToken, Progress, ProgressCallback, check_cancelled
+from .progress import Cancelled, CancelToken, Progress, ProgressCallback
 
 __all__ = [
     "RegistrationOptions", "RegistrationResult", "StartRecord", "register_frame", "mirror_states",

@@ -129,8 +129,6 @@ def _model_names(paths) -> list[str]:
 def run_register(*, images, calibrations, models, inits, method="auto", fit_scale=False, starts="auto",
                  contour="outer", edge_offset_px=None, canny=None, sigma_px=None, progress=None):
     """Read the files, register, and return ``(payload dict for RESULT.json, RegistrationResult)``."""
-    import numpy as np
-
     from recon.camera import rebase_to_first_camera
     from recon.costs import frame_evidence
     from recon.register import RegistrationOptions, register_frame

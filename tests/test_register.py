@@ -17,7 +17,7 @@ from scipy.optimize import least_squares
 
 from recon.camera import Camera, Distortion
 from recon.costs import (
-    BoneState, CollisionPenalty, CostWeights, FrameCost, FrameEvidence, apply_step, contour_sample,
+    BoneState, CollisionPenalty, CostWeights, FrameCost, apply_step, contour_sample,
     edge_distance_residuals, edge_line_residuals, frame_evidence, model_centre, project_with_jacobian,
 )
 from recon.mesh import SurfaceMesh
@@ -362,3 +362,16 @@ def test_a_poor_fit_is_flagged(scene):
                         mask_collimation=False)
     res = register_frame(block, ev, TRUE_POSE, options=OPTS)
     assert "poor_fit" in res.flags
+
+
+def test_zhang_64_starting_rotations_recover_a_far_start(scene):
+    block, views = scene
+    # 45 deg off about two axes: outside the capture range of a single start
+    far = Pose.from_rt(Pose.from_jt_euler312(0, 0, 0, 0, 45.0, -45.0).rotation @ TRUE_POSE.rotation,
+                       TRUE_POSE.translation_mm)
+    single = register_frame(block, views[0], far, options=RegistrationOptions(edge_offset_px=0.0, starts="single"))
+    assert _rot_err(single.pose, TRUE_POSE) > 10.0
+    grid = register_frame(block, views[0], far, options=RegistrationOptions(edge_offset_px=0.0, starts="grid64",
+                                                                             grid_step_deg=15.0))
+    assert len(grid.starts) == 3  # the best three of the 64 coarse runs were refined
+    assert _rot_err(grid.pose, TRUE_POSE) < 0.5, grid.pose
