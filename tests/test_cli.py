@@ -174,7 +174,7 @@ def test_synth_command_writes_a_study_whose_truth_overlays_its_frames(tmp_path, 
 
 @pytest.mark.network
 def test_info_describes_a_study_folder(tmp_path, capsys):
-    assert main(["demo", "--out", str(tmp_path), "--frames", "3"]) == 0
+    assert main(["demo", "--terminal", "--out", str(tmp_path), "--frames", "3"]) == 0
     capsys.readouterr()
     assert main(["info", "--json", str(tmp_path / "session")]) == 0
     info = json.loads(capsys.readouterr().out)

@@ -9,7 +9,7 @@ from viewer.cli import main
 
 @pytest.mark.network
 def test_demo_builds_the_study_and_the_true_contours_meet_the_image_edges(tmp_path, capsys):
-    assert main(["demo", "--out", str(tmp_path), "--frames", "4"]) == 0
+    assert main(["demo", "--terminal", "--out", str(tmp_path), "--frames", "4"]) == 0
     out = capsys.readouterr().out
     medians = {bone: float(v) for bone, v in re.findall(r"(femur|tibia)\s+median ([0-9.]+)", out)}
     assert set(medians) == {"femur", "tibia"}
@@ -20,5 +20,5 @@ def test_demo_builds_the_study_and_the_true_contours_meet_the_image_edges(tmp_pa
 
 
 def test_demo_refuses_a_one_frame_sequence(tmp_path, capsys):
-    assert main(["demo", "--out", str(tmp_path), "--frames", "1"]) == 2
+    assert main(["demo", "--terminal", "--out", str(tmp_path), "--frames", "1"]) == 2
     assert "--frames must be at least 2" in capsys.readouterr().err

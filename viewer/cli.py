@@ -156,9 +156,15 @@ def cmd_bench(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from sessions.demo import run_terminal_demo
+    if args.terminal:
+        from sessions.demo import run_terminal_demo
 
-    return run_terminal_demo(Path(args.out), frames=args.frames, echo=print)
+        return run_terminal_demo(Path(args.out), frames=args.frames, echo=print)
+    from viewer.demo_study import build_demo_study
+    from viewer.view_cmd import serve
+
+    study = build_demo_study(Path(args.out), frames=args.frames, fresh=args.fresh, echo=print)
+    return serve(study, host=args.host, port=args.port, run_for_s=args.run_for)
 
 
 class _progress:
@@ -201,6 +207,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="run the built-in demo study (synthesised from the bone population)")
     p.add_argument("--out", default="fluorokin-demo", help="folder for the demo study (default: %(default)s)")
     p.add_argument("--frames", type=int, default=12, help="frames in the demo sequence (default: %(default)s)")
+    from viewer.view_cmd import add_demo_arguments
+    add_demo_arguments(p)
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("synth", help="write a synthetic fluoroscopy study folder with its ground truth")
@@ -241,6 +249,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_bench)
     from sessions.session_cli import add_session_parser
     add_session_parser(sub)
+    from viewer.view_cmd import add_view_parser
+    add_view_parser(sub)
     from sessions.register_cmd import add_register_parser
     add_register_parser(sub)
     return parser
