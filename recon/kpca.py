@@ -182,7 +182,15 @@ class KernelPCA:
         x = np.asarray(shape, float).reshape(1, -1)
         if x.shape[1] != self.training.shape[1]:
             raise ValueError(f"expected a shape of {self.n_vertices} vertices, got {x.shape[1] // 3}")
-        return pairwise_sqdist(self.training, x)[:, 0]
+        cache = self.__dict__.get("_centred")
+        if cache is None:  # the training shapes about their mean, and their squared norms (computed once)
+            c = self.training.mean(axis=0)
+            t0 = self.training - c
+            cache = (c, t0, np.sum(t0 ** 2, axis=1))
+            self.__dict__["_centred"] = cache
+        c, t0, n0 = cache
+        x0 = x[0] - c
+        return np.maximum(n0 + x0 @ x0 - 2.0 * (t0 @ x0), 0.0) / self.n_vertices
 
     def _centred_kernel_vector(self, kvec) -> np.ndarray:
         r = self.kernel.mean(axis=1)
@@ -246,17 +254,25 @@ class KernelPCA:
             return (w @ self.training).reshape(-1, 3)
         nbrs = self.training[order]  # (n, 3N)
         xbar = nbrs.mean(axis=0)
-        xh = (nbrs - xbar).T  # X H, (3N, n)
-        u, lam, vt = np.linalg.svd(xh, full_matrices=False)  # Eq. 10
+        # Eq. 10 without forming U: the centred neighbours' Gram matrix X H' X H = V Lambda^2 V' follows
+        # from their squared distances (classical scaling), and U = X H V Lambda^-1.
+        n_sel = len(order)
+        dn = self.sqdist[np.ix_(order, order)] * self.n_vertices
+        h = np.eye(n_sel) - 1.0 / n_sel
+        gram = -0.5 * h @ dn @ h
+        ev, v = np.linalg.eigh(0.5 * (gram + gram.T))
+        ev, v = ev[::-1], v[:, ::-1]
+        lam = np.sqrt(np.clip(ev, 0.0, None))
         keep = lam > lam[0] * max(tol, 1e-12) if lam[0] > 0 else np.zeros(len(lam), bool)
         if not keep.any():
             return xbar.reshape(-1, 3)
-        u, lam, vt = u[:, keep], lam[keep], vt[keep]
+        lam, vt = lam[keep], v[:, keep].T
         z = lam[:, None] * vt  # (m, n): columns z_i
         d0 = np.sum(z ** 2, axis=0)
         target = d2[order] * self.n_vertices  # back to squared distances of the flat vectors
         zhat = -0.5 * (vt @ (target - d0)) / lam  # Eq. 11
-        return (u @ zhat + xbar).reshape(-1, 3)  # Eq. 12
+        coeff = vt.T @ (zhat / lam)  # U zhat = X H (V Lambda^-1 zhat)
+        return (xbar + coeff @ (nbrs - xbar)).reshape(-1, 3)  # Eq. 12
 
     def approximate(self, shape, n_components: int | None = None, n_neighbours: int | None = None) -> np.ndarray:
         """Project a shape on the first k axes and return its pre-image, (N, 3)."""

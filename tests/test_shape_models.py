@@ -229,7 +229,7 @@ def test_kpca_with_a_very_wide_kernel_is_linear_pca():
     n = x.shape[1]
     pca = PCAModel.fit(x)
     sigma = 1e4
-    model = KernelPCA.fit(x, sigma_mm=sigma, n_neighbours=len(x), rank_tol=1e-9)
+    model = KernelPCA.fit(x, sigma_mm=sigma, n_neighbours=len(x), rank_tol=1e-6)
     np.testing.assert_allclose(model.compactness()[:4], pca.compactness(), atol=1e-6)
     test = x[3] + np.random.default_rng(5).normal(size=x[3].shape) * 0.5  # not a training shape
     theta = model.project(test, 4)

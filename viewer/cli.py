@@ -144,6 +144,10 @@ def cmd_bench(args) -> int:
 
     if args.what == "render":
         report, table = bench.bench_render(runs=args.runs), bench.format_table
+    elif args.what == "shape":  # the 3-D parts: shape models and template deformation
+        from sessions import bench_shape
+
+        report, table = bench_shape.bench_shape_models(runs=args.runs), bench_shape.format_table
     else:  # "session": argparse restricts the choices
         from sessions import bench_session
 
@@ -243,7 +247,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_overlay)
 
     p = sub.add_parser("bench", help="benchmarks: a readable table and a JSON report")
-    p.add_argument("what", choices=["render", "session"])
+    p.add_argument("what", choices=["render", "session", "shape"])
     p.add_argument("--runs", type=int, default=20)
     p.add_argument("--out", help="JSON report path (default: bench-WHAT.json)")
     p.set_defaults(func=cmd_bench)

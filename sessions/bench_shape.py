@@ -1,0 +1,350 @@
+"""``fluorokin bench shape`` (3-D part): shape models and template deformation on the bone population.
+
+What it measures, per bone (femur, tibia), on the documented split of
+:mod:`recon.shape_data` (rigid Procrustes, size kept; 10 held-out evaluation subjects,
+seed 4; outliers 89, 170, 271 excluded from both):
+
+* ``compactness``: cumulative variance fraction against the number of components for
+  linear PCA and for kernel PCA at the paper's sigma sweep (Fig. 16).
+* ``generalisation``: leave-one-out RMS (Eq. 19, mm) against the number of components
+  1..10, linear PCA and KPCA for every sigma (Fig. 15), over every ``loo_every``-th
+  training subject (all of them with ``loo_every=1``); and the same on the held-out
+  subjects with models trained on the training set.
+* ``best_fit``: the best 3-D-to-3-D fit of each model to each held-out subject (rigid
+  alignment alternating with projection; the paper quotes 0.6-0.7 mm), RMS (Eq. 19) and
+  point-to-surface statistics.
+* ``laplacian``: Karade's template deformation of the mean femur to each held-out
+  subject's simulated biplane outlines (:func:`recon.laplacian.deform_to_contours`),
+  known pose, two camera set-ups (:func:`recon.synth.fluoroscope_cameras` with its
+  default 75 deg oblique pair, and a 90 deg ML/AP pair as in the paper), SOM and
+  closest-point correspondences: point-to-surface statistics before / after the
+  alignment / after the deformation over the vertices seen by both images, and Eq. 19
+  over those and over the whole bone.
+* ``results``: timings (median / p90 / min ms) in the table every benchmark prints.
+
+What it does NOT do: the two-stage reconstruction from fluoroscopy (issue 4 item 3) and
+the paper's Table 1 over synthetic deep-knee-bend sequences need the registration
+engine; this module reports the 3-D parts only.
+
+Caveat: the population's subjects are 10-mode PCA reconstructions, so linear PCA with 10
+components rebuilds held-out subjects almost exactly (what remains is the rigid
+alignment's residue); the component sweep is the informative part.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .bench import _versions, results_table, time_ms, timing_stats
+
+__all__ = ["bench_shape_models", "shape_model_tables", "laplacian_table", "format_table", "place_bone"]
+
+
+def place_bone(vertices, frame, rotation, position_mm) -> np.ndarray:
+    """Vertices moved so the bone's anatomical ``frame`` (4x4 frame -> vertices) sits at
+    ``position_mm`` with axes ``rotation`` (3x3, anatomical -> world)."""
+    pose = np.eye(4)
+    pose[:3, :3] = rotation
+    pose[:3, 3] = position_mm
+    m = pose @ np.linalg.inv(frame)
+    return np.asarray(vertices, float) @ m[:3, :3].T + m[:3, 3]
+
+
+def _best_sigma(test_rms: dict, k_index: int) -> float:
+    return min(test_rms, key=lambda s: test_rms[s][k_index])
+
+
+def shape_model_tables(pop, sigmas_mm=None, components=range(1, 11), loo_every: int = 10,
+                       n_neighbours: int = 20, compactness_components: int = 20, fit_subjects=None) -> dict:
+    """Compactness, generalisation, held-out RMS and best 3-D fits for one bone (see the module notes)."""
+    from recon import kpca as kp
+    from recon.shape_data import surface_rms, training_set
+    from recon.shape_metrics import best_fit, p2s_stats
+    from recon.ssm import PCAModel
+    from recon.ssm import generalisation as pca_generalisation
+
+    sigmas = tuple(float(s) for s in (kp.PAPER_SIGMAS_MM if sigmas_mm is None else sigmas_mm))
+    ks = [int(k) for k in components]
+    t0 = time.perf_counter()
+    ts = training_set(pop)
+    x = ts.matrix
+    d2 = kp.pairwise_sqdist(x)
+    out: dict = {"bone": pop.bone, "split": ts.split.describe(), "alignment": ts.alignment,
+                 "n_train": int(ts.n_train), "test_subjects": [int(i) for i in ts.test_subjects],
+                 "n_vertices": int(ts.n_vertices)}
+    out["compactness"] = kp.compactness_curves(x, sigmas, compactness_components, sqdist=d2)
+    out["compactness"]["kpca"] = {str(k): v for k, v in out["compactness"]["kpca"].items()}
+
+    folds = np.arange(0, ts.n_train, max(int(loo_every), 1))
+    lin = pca_generalisation(x, ks, subset=folds)
+    ker = kp.generalisation(x, sigmas, ks, subset=folds, n_neighbours=n_neighbours, sqdist=d2)
+    out["generalisation"] = {
+        "components": ks, "folds": int(len(folds)), "loo_every": int(loo_every), "n_neighbours": int(n_neighbours),
+        "pca_mean_mm": lin["mean_mm"], "pca_sd_mm": lin["sd_mm"],
+        "kpca_mean_mm": {str(s): v for s, v in ker["mean_mm"].items()},
+        "kpca_sd_mm": {str(s): v for s, v in ker["sd_mm"].items()},
+    }
+
+    pca = PCAModel.fit(x, n_components=max(ks))
+    kmodels = {s: kp.KernelPCA.fit(x, s, sqdist=d2, n_neighbours=n_neighbours) for s in sigmas}
+    test = ts.test_shapes
+    test_pca = [float(np.mean([surface_rms(pca.approximate(t, k), t) for t in test])) for k in ks]
+    test_kpca = {}
+    for s, m in kmodels.items():
+        test_kpca[s] = [float(np.mean([surface_rms(m.approximate(t, k), t) for t in test])) if k <= m.n_components
+                        else float("nan") for k in ks]
+    out["held_out"] = {"components": ks, "pca_mean_mm": test_pca, "kpca_mean_mm": {str(s): v for s, v in test_kpca.items()}}
+
+    # does KPCA beat PCA? best sigma per component count, held-out and leave-one-out
+    verdict = []
+    for a, k in enumerate(ks):
+        s_best = _best_sigma(test_kpca, a)
+        s_loo = min(ker["mean_mm"], key=lambda s: ker["mean_mm"][s][a])
+        verdict.append({"k": k, "pca_held_out_mm": test_pca[a], "kpca_best_held_out_mm": test_kpca[s_best][a],
+                        "kpca_best_sigma_held_out": s_best, "pca_loo_mm": lin["mean_mm"][a],
+                        "kpca_best_loo_mm": ker["mean_mm"][s_loo][a], "kpca_best_sigma_loo": s_loo,
+                        "kpca_beats_pca": bool(test_kpca[s_best][a] < test_pca[a] and
+                                               ker["mean_mm"][s_loo][a] < lin["mean_mm"][a])})
+    out["kpca_vs_pca"] = verdict
+
+    # best achievable 3-D-to-3-D fit to each held-out subject, in its own (unaligned) frame
+    k_fit = [k for k in (5, 10) if k <= max(ks)]
+    s_fit = _best_sigma(test_kpca, ks.index(max(ks)))
+    fits = {f"pca_k{k}": [] for k in k_fit}
+    fits.update({f"kpca_sigma{s_fit:g}_k{k}": [] for k in k_fit})
+    p2s_fit = {key: [] for key in fits}
+    for subj in ts.test_subjects[: None if fit_subjects is None else int(fit_subjects)]:
+        truth = pop.subject_vertices(int(subj))
+        for k in k_fit:
+            for key, approx, mean in (
+                (f"pca_k{k}", lambda s, k=k: pca.approximate(s, k), pca.mean_shape()),
+                (f"kpca_sigma{s_fit:g}_k{k}", lambda s, k=k: kmodels[s_fit].approximate(s, k),
+                 kmodels[s_fit].mean_shape()),
+            ):
+                r = best_fit(approx, mean, truth)
+                fits[key].append(r["rms_eq19"])
+                p2s_fit[key].append(p2s_stats(r["vertices"], truth, pop.faces)["mean"])
+    out["best_fit"] = {key: {"rms_mean_mm": float(np.mean(v)), "rms_sd_mm": float(np.std(v)),
+                             "rms_max_mm": float(np.max(v)), "p2s_mean_mm": float(np.mean(p2s_fit[key])),
+                             "per_subject_rms_mm": [float(a) for a in v]} for key, v in fits.items()}
+    out["seconds"] = time.perf_counter() - t0
+    return out
+
+
+def _fov_mask(vertices, cameras) -> np.ndarray:
+    seen = np.ones(len(vertices), bool)
+    for cam in cameras:
+        uv = cam.project(vertices)
+        seen &= np.all(np.isfinite(uv), axis=1) & (uv[:, 0] >= 0) & (uv[:, 0] <= cam.width - 1) \
+            & (uv[:, 1] >= 0) & (uv[:, 1] <= cam.height - 1)
+    return seen
+
+
+def laplacian_table(populations: dict, subjects, bone: str = "femur", setups=("oblique75", "mlap90"),
+                    correspondences=("som", "closest"), maps_dir=None) -> dict:
+    """Karade's deformation of the mean bone to each subject's simulated outlines (see the module notes)."""
+    from recon.knee import femur_frame, landmarks_from_population, tibia_frame
+    from recon.laplacian import deform_to_contours, outline_polylines
+    from recon.mesh import SurfaceMesh
+    from recon.motion import sagittal_view_rotation
+    from recon.shape_metrics import p2s_stats, surface_rms
+    from recon.synth import FluoroscopeSettings, fluoroscope_cameras
+
+    pop = populations[bone]
+    lm = landmarks_from_population(populations)
+    frame = (lambda v: femur_frame(v, lm)) if bone == "femur" else (lambda v: tibia_frame(v, None, lm))
+    knee = np.array([0.0, 0.0, 800.0])
+    out: dict = {"bone": bone, "subjects": [int(s) for s in subjects], "setups": {}}
+    for setup in setups:
+        if setup == "oblique75":
+            cams = fluoroscope_cameras(views=2)
+            rot = sagittal_view_rotation(pop.side, 37.5)
+        elif setup == "mlap90":
+            cams = fluoroscope_cameras(views=2, settings=FluoroscopeSettings(biplane_angle_deg=90.0))
+            rot = sagittal_view_rotation(pop.side, 0.0)
+        else:
+            raise ValueError(f"unknown camera set-up {setup!r}")
+        template = SurfaceMesh(place_bone(pop.mean_vertices, frame(pop.mean_vertices), rot, knee), pop.faces,
+                               name=f"mean_{bone}")
+        rows = {c: [] for c in correspondences}
+        for subj in subjects:
+            raw = pop.subject_vertices(int(subj))
+            truth = place_bone(raw, frame(raw), rot, knee)
+            true_mesh = SurfaceMesh(truth, pop.faces, name=f"{bone}_subject{int(subj):03d}")
+            contours = [outline_polylines(true_mesh, cam) for cam in cams]
+            seen = _fov_mask(truth, cams)
+            for corr in correspondences:
+                res = deform_to_contours(template, cams, contours, correspondence=corr)
+                row = {"subject": int(subj), "seconds": res.seconds, "fov_vertices": int(seen.sum())}
+                for stage, v in (("before", template.vertices), ("aligned", res.aligned.vertices),
+                                 ("after", res.mesh.vertices)):
+                    st = p2s_stats(v, truth, pop.faces, mask=seen)
+                    row[stage] = {"p2s_mean": st["mean"], "p2s_rms": st["rms"], "p2s_max": st["max"],
+                                  "p2s_var": st["var"], "rms_eq19_fov": surface_rms(v[seen], truth[seen]),
+                                  "rms_eq19_all": surface_rms(v, truth)}
+                rows[corr].append(row)
+                if maps_dir is not None and subj == subjects[0]:
+                    from .shape_maps import save_distance_map
+
+                    save_distance_map(Path(maps_dir) / f"{bone}_subject{int(subj):03d}_lsd_{corr}_{setup}",
+                                      res.mesh, true_mesh)
+        summary = {}
+        for corr, rs in rows.items():
+            summary[corr] = {
+                stage: {key: float(np.mean([r[stage][key] for r in rs])) for key in rs[0][stage]}
+                for stage in ("before", "aligned", "after")
+            }
+            summary[corr]["improved_subjects"] = int(sum(r["after"]["p2s_mean"] < r["aligned"]["p2s_mean"] for r in rs))
+            summary[corr]["seconds_mean"] = float(np.mean([r["seconds"] for r in rs]))
+        out["setups"][setup] = {"per_subject": rows, "mean": summary}
+    return out
+
+
+def _timings(populations: dict, runs: int) -> dict:
+    from recon import kpca as kp
+    from recon.laplacian import LaplacianDeformer, deform_to_contours, outline_polylines
+    from recon.mesh import SurfaceMesh
+    from recon.shape_data import training_set
+    from recon.shape_metrics import p2s_stats
+    from recon.ssm import PCAModel
+
+    fem = populations["femur"]
+    ts = training_set(fem)
+    x = ts.matrix
+    d2 = kp.pairwise_sqdist(x)
+    pca = PCAModel.fit(x, n_components=10)
+    kmodel = kp.KernelPCA.fit(x, 50.0, sqdist=d2)
+    t = ts.test_shapes[0]
+    mesh = fem.mean_mesh()
+    rng = np.random.default_rng(0)
+    ids = rng.choice(fem.n_vertices, 200, replace=False)
+    targets = mesh.vertices[ids] + rng.normal(scale=0.5, size=(200, 3))
+    deformer = LaplacianDeformer(mesh.vertices, mesh.faces)
+    from recon.knee import femur_frame, landmarks_from_population
+    from recon.motion import sagittal_view_rotation
+    from recon.synth import fluoroscope_cameras
+
+    lm = landmarks_from_population(populations)
+    cams = fluoroscope_cameras(views=2)
+    rot = sagittal_view_rotation("right", 37.5)
+    knee = np.array([0.0, 0.0, 800.0])
+    template = SurfaceMesh(place_bone(fem.mean_vertices, femur_frame(fem.mean_vertices, lm), rot, knee), fem.faces)
+    sv = fem.subject_vertices(int(ts.test_subjects[0]))
+    target = SurfaceMesh(place_bone(sv, femur_frame(sv, lm), rot, knee), fem.faces)
+    contours = [outline_polylines(target, c) for c in cams]
+    tasks = {
+        "pca_fit_femur": (lambda: PCAModel.fit(x, n_components=10), max(1, runs // 2)),
+        "kpca_fit_femur": (lambda: kp.KernelPCA.fit(x, 50.0, sqdist=d2), runs),
+        "pairwise_sqdist": (lambda: kp.pairwise_sqdist(x), max(1, runs // 2)),
+        "pca_project_rebuild": (lambda: pca.approximate(t, 10), runs),
+        "kpca_project_preimage": (lambda: kmodel.approximate(t, 10), runs),
+        "laplacian_solve": (lambda: LaplacianDeformer(mesh.vertices, mesh.faces).deform(ids, targets), runs),
+        "laplacian_resolve": (lambda: deformer.deform(ids, targets), runs),
+        "karade_pipeline": (lambda: deform_to_contours(template, cams, contours), max(1, runs // 2)),
+        "p2s_stats_femur": (lambda: p2s_stats(template.vertices, target.vertices, target.faces), runs),
+    }
+    results = {}
+    for name, (fn, n) in tasks.items():
+        fn()
+        results[name] = timing_stats(time_ms(fn, n), None)
+    return results
+
+
+def bench_shape_models(runs: int = 5, loo_every: int = 10, bones=("femur", "tibia"), sigmas_mm=None,
+                       laplacian_subjects: int = 10, fit_subjects: int | None = None, maps_dir=None,
+                       timings: bool = True) -> dict:
+    """The shape benchmark report (JSON-ready). Needs the bone population (downloads it once).
+
+    The defaults are the full benchmark (about 8 min on 2 busy cores); ``loo_every``,
+    ``laplacian_subjects``, ``fit_subjects`` (held-out subjects for the best fits, default all
+    10) and ``timings`` shrink it. ``maps_dir``: write signed-distance maps (PLY + VTK) of the
+    first subject's Laplacian reconstructions there.
+    """
+    from recon import kpca as kp
+    from recon.shape_data import held_out_split
+
+    from .population import load_population
+
+    runs = int(runs)
+    if runs < 1:
+        raise ValueError(f"runs must be at least 1, got {runs}")
+    t0 = time.perf_counter()
+    populations = load_population()
+    sigmas = tuple(kp.PAPER_SIGMAS_MM if sigmas_mm is None else sigmas_mm)
+    tables = {bone: shape_model_tables(populations[bone], sigmas, loo_every=loo_every, fit_subjects=fit_subjects)
+              for bone in bones}
+    split = held_out_split(populations["femur"].n_subjects, exclude=populations["femur"].outlier_subjects)
+    subjects = list(split.test[: int(laplacian_subjects)])
+    lsd = laplacian_table(populations, subjects, "femur", maps_dir=maps_dir) if laplacian_subjects else None
+    results = _timings(populations, runs) if timings else {}
+    return {
+        "benchmark": "shape",
+        "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(),
+                    "processor": platform.processor() or platform.machine()},
+        "library_versions": _versions(),
+        "runs": runs,
+        "sigmas_mm": [float(s) for s in sigmas],
+        "shape_models": tables,
+        "laplacian": lsd,
+        "results": results,
+        "seconds": time.perf_counter() - t0,
+        "not_covered": "two-stage reconstruction from fluoroscopy (Table 1 layout) needs the registration engine",
+    }
+
+
+def _fmt_row(label: str, values, width: int = 7, fmt: str = "{:.3f}") -> str:
+    return f"{label:<22}" + "".join(f"{fmt.format(v):>{width}}" for v in values)
+
+
+def format_table(report: dict) -> str:
+    """Readable tables of a :func:`bench_shape_models` report, then the timing table."""
+    lines: list[str] = []
+    for bone, t in report["shape_models"].items():
+        ks = t["generalisation"]["components"]
+        lines += ["", f"== {bone}: {t['split']}; {t['alignment']} alignment (size kept), {t['n_vertices']} vertices",
+                  "", "compactness (cumulative variance fraction) vs components"]
+        comp = t["compactness"]
+        show = [1, 2, 3, 5, 10, 15, 20]
+        show = [k for k in show if k <= len(comp["components"])]
+        lines.append(_fmt_row("components", show, fmt="{:d}"))
+        lines.append(_fmt_row("PCA", [comp["pca"][k - 1] for k in show], fmt="{:.4f}", width=8))
+        for s, c in comp["kpca"].items():
+            lines.append(_fmt_row(f"KPCA sigma {float(s):g}", [c[k - 1] for k in show], fmt="{:.4f}", width=8))
+        g = t["generalisation"]
+        lines += ["", f"generalisation: leave-one-out RMS (mm, eq 19) over {g['folds']} folds vs components"]
+        lines.append(_fmt_row("components", ks, fmt="{:d}"))
+        lines.append(_fmt_row("PCA", g["pca_mean_mm"]))
+        for s, v in g["kpca_mean_mm"].items():
+            lines.append(_fmt_row(f"KPCA sigma {float(s):g}", v))
+        h = t["held_out"]
+        lines += ["", "held-out subjects (trained on the training set): mean RMS (mm) vs components"]
+        lines.append(_fmt_row("PCA", h["pca_mean_mm"]))
+        for s, v in h["kpca_mean_mm"].items():
+            lines.append(_fmt_row(f"KPCA sigma {float(s):g}", v))
+        beats = [v["k"] for v in t["kpca_vs_pca"] if v["kpca_beats_pca"]]
+        lines.append(f"KPCA (best sigma) beats PCA at components: {beats if beats else 'none'}")
+        lines += ["", "best 3-D-to-3-D fit to the held-out subjects (rigid + shape): RMS mean / sd / max, P2S mean (mm)"]
+        for key, v in t["best_fit"].items():
+            lines.append(f"  {key:<24}{v['rms_mean_mm']:8.3f}{v['rms_sd_mm']:8.3f}{v['rms_max_mm']:8.3f}"
+                         f"{v['p2s_mean_mm']:8.3f}")
+    lsd = report.get("laplacian")
+    if lsd:
+        lines += ["", f"== Laplacian template deformation, mean {lsd['bone']} -> held-out subjects {lsd['subjects']}",
+                  "   (vertices seen by both images; P2S mean / RMS / max, eq-19 RMS in view and whole bone, mm)"]
+        for setup, s in lsd["setups"].items():
+            for corr, m in s["mean"].items():
+                lines.append(f"  {setup} {corr:<8} improved {m['improved_subjects']}/{len(lsd['subjects'])}, "
+                             f"{m['seconds_mean']:.2f} s each")
+                for stage in ("before", "aligned", "after"):
+                    st = m[stage]
+                    lines.append(f"    {stage:<8}{st['p2s_mean']:7.3f}{st['p2s_rms']:7.3f}{st['p2s_max']:7.3f}"
+                                 f"{st['rms_eq19_fov']:8.3f}{st['rms_eq19_all']:8.3f}")
+    machine = report["machine"]
+    header = [f"shape benchmark: {machine['cpu_count']} CPUs, {machine['platform']}, {report['runs']} runs, "
+              f"{report.get('seconds', 0):.0f} s in all"]
+    return "\n".join(header + lines + ["", results_table(report, ["timings"], first_column="operation")])
