@@ -237,3 +237,42 @@ def test_contours_feed_the_evidence_and_an_optimisation_stores_a_flagged_or_clea
     assert name.endswith(".csv") and b"femur" in content and info["rows"] >= 1
     dm = app.distance_map("femur", "truth")
     assert dm["min"] < 0 < dm["max"]
+
+
+@pytest.mark.network
+def test_fluorokin_demo_starts_the_viewer_and_prints_its_url(tmp_path):
+    import subprocess
+    import sys
+
+    port = _free_port()
+    out = subprocess.run([sys.executable, "-m", "viewer.cli", "demo", "--out", str(tmp_path), "--frames", "3",
+                          "--port", str(port), "--run-for", "1"], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert f"open http://127.0.0.1:{port} in a browser" in out.stdout
+    assert (tmp_path / "viewer-study" / "study.sqlite").is_file()
+    # a second start reuses the study (the analyst's work is kept)
+    out = subprocess.run([sys.executable, "-m", "viewer.cli", "demo", "--out", str(tmp_path), "--frames", "3",
+                          "--port", str(port), "--run-for", "0.2"], capture_output=True, text=True, timeout=300)
+    assert "reusing the demo study" in out.stdout
+
+
+@pytest.mark.network
+def test_view_on_another_host_warns(tmp_path, app):
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "viewer.cli", "view", str(app.study.folder), "--host", "0.0.0.0",
+                          "--port", str(_free_port()), "--run-for", "0.2"], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "warning: listening on 0.0.0.0" in out.stderr
+
+
+@pytest.mark.network
+def test_viewer_benchmark_meets_its_targets_without_a_browser():
+    from viewer.bench_viewer import bench_viewer, format_table
+
+    report = bench_viewer(runs=1, client="none")
+    r = report["results"]
+    assert r["gizmo->overlay"]["meets_target"] and r["cancel->stopped"]["meets_target"], format_table(report)
+    assert 20.0 <= report["stream_hz_median"] <= 31.0, format_table(report)

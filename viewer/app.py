@@ -106,6 +106,7 @@ class RunState:
     init_poses: dict
     started: float = field(default_factory=time.perf_counter)
     latest: Progress | None = None
+    last_pushed: Progress | None = None
     reports: int = 0
     pushed: int = 0
     push_times: list = field(default_factory=list)
@@ -176,11 +177,29 @@ class FluorokinApp:
             self.bones = st.bones()
             self.meshes = {b: st.load_model_mesh(b) for b in self.bones}
             self.frame_numbers = st.frame_numbers()
-        self.detectors: dict[str, Detector] = {c: detector_for(self.cameras[c]) for c in self.camera_names}
+        self.detectors: dict[str, Detector] = {c: detector_for(self.cameras[c], self._fallback_detector_mm(c))
+                                               for c in self.camera_names}
         self.centres = {b: self._pivot(b) for b in self.bones}
         self.view_rotation = self.detectors[self.camera_names[0]].rotation
         default = [b for b in ("femur", "tibia") if b in self.bones] or self.bones[:2]
         self.default_optimise = default[:2]
+
+    def _fallback_detector_mm(self, camera: str) -> float:
+        """Where to draw a detector whose distance the calibration does not give (no pixel pitch): behind the
+        bones (1.3 x their depth at the first stored poses), else 1000 mm. The image is the same at any distance."""
+        from .geometry import DEFAULT_DETECTOR_MM
+
+        cam = self.cameras[camera]
+        depths = []
+        with self.db:
+            for bone in self.bones:
+                mats = self.study.pose_matrices(bone)
+                posed = [m for m in mats if np.all(np.isfinite(m))]
+                if posed:
+                    centre = Pose(posed[0]).apply(self.meshes[bone].vertices.mean(axis=0)[None])
+                    depths.append(float(cam.to_camera(centre)[0, 2]))
+        depths = [d for d in depths if d > 0]
+        return max(DEFAULT_DETECTOR_MM, 1.3 * float(np.median(depths))) if depths else DEFAULT_DETECTOR_MM
 
     def _pivot(self, bone: str) -> np.ndarray:
         """The gizmo's pivot in model coordinates: the centre of the part of the bone camera 1 sees at its
@@ -644,13 +663,14 @@ class FluorokinApp:
     def _render_loop(self) -> None:
         last_stream = 0.0
         while not self._stopped:
-            self._wake.wait(timeout=0.25)
+            if not self._wake.wait(timeout=0.25):
+                continue
             if self._stopped:
                 break
             self._wake.clear()
             with self.lock:
                 run = self.run
-            if run is not None and run.latest is not None:
+            if run is not None:  # every push during a run is a stream update: at most STREAM_HZ
                 due = last_stream + 1.0 / STREAM_HZ
                 now = time.perf_counter()
                 if now < due:
@@ -695,7 +715,8 @@ class FluorokinApp:
         for t_req in requests.values():
             self.metrics["gizmo_to_overlay_ms"].append((t1 - t_req) * 1e3)
             self.metrics.setdefault("gizmo_wait_ms", []).append((t0 - t_req) * 1e3)
-        if streamed is not None:
+        if streamed is not None and streamed is not run.last_pushed:
+            run.last_pushed = streamed
             run.pushed += 1
             run.push_times.append(t1)
 
@@ -1029,12 +1050,14 @@ class FluorokinApp:
                 return None
             run = RunState(kind, frame, bones, CancelToken(), {b: self.poses[b] for b in bones},
                            frames_total=len(frames))
+            self._worker_thread = threading.Thread(target=self._worker, args=(run, frames),
+                                                   name="fluorokin-optimise", daemon=True)
             self.run = run
-        self._set_editing_enabled(False)
-        self.g_progress.value = 0.0
-        self.g_progress.animated = True
-        self.g_run_info.content = f"starting {kind} ..."
-        threading.Thread(target=self._worker, args=(run, frames), name="fluorokin-optimise", daemon=True).start()
+            self._set_editing_enabled(False)
+            self.g_progress.value = 0.0
+            self.g_progress.animated = True
+            self.g_run_info.content = f"starting {kind} ..."
+            self._worker_thread.start()
         return run
 
     def cancel_run(self) -> None:
@@ -1180,13 +1203,13 @@ class FluorokinApp:
         self.refresh_plots()
 
     def wait_for_run(self, timeout: float = 60.0) -> RunState | None:
-        t = time.perf_counter() + timeout
-        while time.perf_counter() < t:
-            with self.lock:
-                if self.run is None:
-                    return self.last_run
-            time.sleep(0.02)
-        raise TimeoutError("the optimisation did not finish in time")
+        """Block until the current run (and its bookkeeping) has finished; returns it."""
+        thread = getattr(self, "_worker_thread", None)
+        if thread is not None:
+            thread.join(timeout)
+            if thread.is_alive():
+                raise TimeoutError("the optimisation did not finish in time")
+        return self.last_run
 
     # ------------------------------------------------------------------------------------------
     # Review
@@ -1396,5 +1419,10 @@ class FluorokinApp:
             run = self.run
         if run is not None:
             run.cancel.cancel()
+        thread = getattr(self, "_worker_thread", None)
+        if thread is not None:
+            thread.join(30)
+        self._render_thread.join(5)
         self.server.stop()
-        self.study.close()
+        with self.db:
+            self.study.close()

@@ -111,9 +111,10 @@ class Detector:
         return float(2.0 * np.arctan2(c.height / 2.0, c.fy))
 
 
-def detector_for(camera: Camera) -> Detector:
+def detector_for(camera: Camera, fallback_mm: float = DEFAULT_DETECTOR_MM) -> Detector:
+    """The detector at the principal distance; without a pixel pitch (MayaCam) at ``fallback_mm``."""
     pd = camera.principal_distance_mm
-    return Detector(camera, float(pd) if pd and np.isfinite(pd) and pd > 0 else DEFAULT_DETECTOR_MM)
+    return Detector(camera, float(pd) if pd and np.isfinite(pd) and pd > 0 else float(fallback_mm))
 
 
 def gizmo_matrix(pose: Pose, centre_model) -> np.ndarray:
