@@ -41,8 +41,10 @@ Terms
     divided by ``sqrt`` of the number of tested vertices. It is not the KPCA paper's
     collision score (its eq. 18 / Algorithm 2), which is a later item.
 
-With two bones, outline points hidden behind the other bone's silhouette are also left out
-of the edge term (``occlusion`` in :class:`FrameCost`).
+Points that cannot show an edge are left out of the edge term (each group is averaged over
+the rest): outside the image or in its ignore mask (bones reach beyond the field of view),
+and, with two bones, behind the other bone's silhouette (``outside_view`` and
+``occlusion`` in :class:`FrameCost`).
 
 Pose parameters
 ---------------
@@ -96,6 +98,9 @@ __all__ = [
 DEFAULT_TRUNCATIONS_PX: tuple[float, ...] = (20.0, 10.0, 5.0)
 #: Edge models of the "edge" term.
 EDGE_MODELS = ("auto", "line", "distance")
+#: Hidden points (outside the view, occluded) are left out of a group only while at least
+#: this many of its points remain (80 px of outline at the default 2 px spacing).
+MIN_VISIBLE_POINTS = 40
 #: Fewer edge pixels than this (after masking) and a frame has "no usable edges".
 MIN_EDGE_PIXELS = 50
 
@@ -1011,14 +1016,21 @@ class FrameCost:
         the line edge model (see :func:`edge_line_residuals`).
     occlusion : two bones: outline points of one bone that fall inside the other bone's
         silhouette are left out of the edge term (metal over metal shows no edge there; the
-        group is averaged over its visible points). Ignored when more than 80 % is hidden.
+        group is averaged over its visible points).
+    outside_view : "ignore" (default): points outside the image or in its ignore mask are
+        left out of the edge term the same way (bones reach beyond the field of view);
+        "penalise": they cost the maximum. Either way, when fewer than ``MIN_VISIBLE_POINTS``
+        (40) of a group's points remain, all of them count.
     """
 
     def __init__(self, meshes: Sequence[SurfaceMesh], views: Sequence[FrameEvidence], truncation_px: float, *,
                  weights: CostWeights = CostWeights(), spacing_px: float = 2.0, fit_scale: bool = False,
                  collision: CollisionPenalty | None = None, reject_sigma: float | None = 3.0,
                  contour: str = "outer", edge_offset_px: float = 0.0, edge_model: str = "auto",
-                 polarity=0, occlusion: bool = True):
+                 polarity=0, occlusion: bool = True, outside_view: str = "ignore"):
+        if outside_view not in ("ignore", "penalise"):
+            raise ValueError(f"outside_view must be 'ignore' or 'penalise', got {outside_view!r}")
+        self.outside_view = outside_view
         self.occlusion = bool(occlusion)
         pol = list(polarity) if isinstance(polarity, (list, tuple)) else [polarity] * len(views)
         if len(pol) != len(views) or any(p not in (-1, 0, 1) for p in pol):
@@ -1084,21 +1096,30 @@ class FrameCost:
             return edge_line_residuals(uv, juv, ev, tau, normaliser=norm, outward=outward, polarity=self.polarity[v])
         return edge_distance_residuals(uv, juv, ev, tau, normaliser=norm)
 
-    def _occluded(self, b: int, v: int, uv) -> np.ndarray | None:
-        """Two bones: which of bone ``b``'s points lie inside the other bone's silhouette in view
-        ``v`` (``None`` when occlusion is off, nothing is hidden, or almost everything is)."""
-        if not self.occlusion or len(self.meshes) != 2:
-            return None
-        hit = self._mask_caches.get((1 - b, v), {}).get("mask")
-        if hit is None:
-            return None
-        mask, x0, y0 = hit[1]
-        ij = np.rint(np.nan_to_num(np.asarray(uv), nan=-1e9) - [x0, y0]).astype(np.int64)
-        h, w = mask.shape
-        ok = (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < w) & (ij[:, 1] < h)
-        hidden = np.zeros(len(ij), bool)
-        hidden[ok] = mask[ij[ok, 1], ij[ok, 0]]
-        if not hidden.any() or hidden.mean() > 0.8:
+    def _hidden(self, b: int, v: int, uv, ev: FrameEvidence) -> np.ndarray | None:
+        """Points of bone ``b`` in view ``v`` that cannot be matched to an edge and are left out of
+        the edge term: outside the image or in its ignore mask (``outside_view="ignore"``), and,
+        for two bones, inside the other bone's silhouette (``occlusion``). ``None`` when nothing
+        is left out -- or when fewer than ``MIN_VISIBLE_POINTS`` points would remain: then every
+        point counts (hidden ones at the maximum cost), so that a model cannot lower its cost by
+        leaving the view."""
+        uv = np.nan_to_num(np.asarray(uv, float), nan=-1e9)
+        hidden = np.zeros(len(uv), bool)
+        if self.outside_view == "ignore":
+            ij = np.rint(uv).astype(np.int64)
+            inside = (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < ev.camera.width) & (ij[:, 1] < ev.camera.height)
+            hidden = ~inside
+            if ev.ignore_mask is not None and inside.any():
+                hidden[inside] = ev.ignore_mask[ij[inside, 1], ij[inside, 0]]
+        if self.occlusion and len(self.meshes) == 2:
+            hit = self._mask_caches.get((1 - b, v), {}).get("mask")
+            if hit is not None:
+                mask, x0, y0 = hit[1]
+                ij = np.rint(uv - [x0, y0]).astype(np.int64)
+                h, w = mask.shape
+                ok = (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < w) & (ij[:, 1] < h)
+                hidden[ok] |= mask[ij[ok, 1], ij[ok, 0]]
+        if not hidden.any() or int((~hidden).sum()) < MIN_VISIBLE_POINTS:
             return None
         return hidden
 
@@ -1123,7 +1144,7 @@ class FrameCost:
             juv = juv[:, :, :k] if jacobian else None
             group_norm = math.sqrt(n * self.n_groups)
             if w.edge > 0:
-                hidden = self._occluded(b, v, uv) if len(pts) else None
+                hidden = self._hidden(b, v, uv, ev) if len(pts) else None
                 if hidden is not None:
                     seen = ~hidden
                     r = np.zeros(len(pts))

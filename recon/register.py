@@ -74,7 +74,8 @@ Flags
 ``RegistrationResult.flags`` lists reasons to review a result: ``"not_converged"``,
 ``"poor_fit"`` (fewer than ``min_inlier_fraction`` of a bone's outline points within the
 final truncation of an edge in some view), ``"ambiguous_mirror"`` (another start reached a
-pose more than 3 deg away at a cost within 5 %), ``"partly_outside_view"``.
+pose more than 3 deg away at a cost within 5 %), ``"partly_outside_view"`` (less than 10 % of
+a bone's contour in some view at the initial pose).
 """
 
 from __future__ import annotations
@@ -141,6 +142,8 @@ class RegistrationOptions:
         rotation.
     occlusion : two bones: leave out outline points hidden behind the other bone (see
         :class:`recon.costs.FrameCost`).
+    outside_view : "ignore" or "penalise" outline points outside the image or its ignore mask
+        (see :class:`recon.costs.FrameCost`).
     min_inlier_fraction : flag "poor_fit" when fewer contour samples end within the final
         truncation of an edge (per bone and view).
     collision_tolerance_mm : penetration allowed before the collision term acts.
@@ -163,6 +166,7 @@ class RegistrationOptions:
     coarse_edge_model: str | None = None
     inplane_first: bool = True
     occlusion: bool = True
+    outside_view: str = "ignore"
     fit_scale: bool = False
     max_iterations: int = 40
     starts: str | int = "auto"
@@ -225,8 +229,8 @@ class RegistrationResult:
     std_jts : per bone, 1-sigma of the JointTrack parameters ``x_mm, y_mm, z_mm, z_rot_deg,
         x_rot_deg, y_rot_deg``.
     covariance : per bone, the local-parameter covariance (rad, mm[, scale]).
-    inlier_fraction : per bone and view (``"femur/cam1"``), fraction of contour samples
-        within the final truncation of an image edge.
+    inlier_fraction : per bone and view (``"femur/cam1"``), fraction of the contour samples
+        that can show an edge (in view, not occluded) within the final truncation of one.
     starts : every start tried (the kept one is ``starts[best_start]``).
     flags : reasons to review the result ("not_converged", "poor_fit", "ambiguous_mirror",
         "partly_outside_view", ...). Empty when nothing looked wrong.
@@ -671,7 +675,7 @@ def register_frame(
             raise ValueError(
                 f"model {name!r} projects entirely outside the image of every view at its initial pose "
                 f"(check --init, the pose convention and the calibration)")
-        if min(seen) < 0.5:
+        if min(seen) < 0.1:  # long bones reach beyond the field of view: only flag the extreme
             flags.append("partly_outside_view")
     truncations = tuple(float(t) for t in (options.truncations_px or (
         DEFAULT_TRUNCATIONS_PX if len(views) == 1 else (60.0, *DEFAULT_TRUNCATIONS_PX))))
@@ -682,7 +686,7 @@ def register_frame(
                      spacing_px=options.spacing_px, fit_scale=options.fit_scale, collision=collision,
                      contour=options.contour, edge_offset_px=options.edge_offset_px,
                      edge_model=options.edge_model, polarity=_polarities(mesh_list, states0, views, options),
-                     occlusion=options.occlusion)
+                     occlusion=options.occlusion, outside_view=options.outside_view)
     all_taus = sorted({float(t) for t in (*truncations, *options.refine_truncations_px)}, reverse=True)
     costs = {tau: base.with_truncation(tau) for tau in all_taus}
     if options.coarse_edge_model is not None:
@@ -845,8 +849,11 @@ def _finish(lin: Linearisation, cost: FrameCost, names, meshes, views, options, 
             continue
         uv, _ = project_with_jacobian(sample.points_model, lin.states[b], cost.centres[b], views[v].camera)
         uv = uv - cost.edge_offset_px * sample.outward_px
-        d = sample_map(views[v].distance_map(tau), uv, outside=tau)
-        inliers[key] = float(np.mean(np.nan_to_num(d, nan=tau) < tau))
+        d = np.nan_to_num(sample_map(views[v].distance_map(tau), uv, outside=tau), nan=tau)
+        hidden = cost._hidden(b, v, uv, views[v])
+        if hidden is not None:
+            d = d[~hidden]
+        inliers[key] = float(np.mean(d < tau))
     if not converged:
         flags.append("not_converged")
     if any(f < options.min_inlier_fraction for f in inliers.values()):

@@ -375,3 +375,52 @@ def test_zhang_64_starting_rotations_recover_a_far_start(scene):
                                                                              grid_step_deg=15.0))
     assert len(grid.starts) == 3  # the best three of the 64 coarse runs were refined
     assert _rot_err(grid.pose, TRUE_POSE) < 0.5, grid.pose
+
+
+# -- a synthetic study of SSM bones (sessions.synth_study) ----------------------------------------
+def _visible_px_err(mesh, camera, pose, truth) -> float:
+    """90th percentile image displacement of the vertices that the true pose puts in view (a long
+    bone's centroid is often far outside the image, where depth errors are magnified)."""
+    uv_true = camera.project(truth.apply(mesh.vertices))
+    inside = np.all((uv_true >= 0) & (uv_true <= [camera.width - 1, camera.height - 1]), axis=1)
+    uv = camera.project(pose.apply(mesh.vertices[inside]))
+    return float(np.percentile(np.linalg.norm(uv - uv_true[inside], axis=1), 90))
+
+
+
+@pytest.mark.network
+@pytest.mark.parametrize("views, flat", [(2, False), (1, True)])
+def test_bones_of_a_synthetic_study_are_registered(tmp_path, population, views, flat):
+    import json
+
+    from recon.camera import rebase_to_first_camera
+    from sessions.calibration import read_calibration
+    from sessions.images import read_image
+    from sessions.models import load_mesh
+    from sessions.synth_study import write_synth_study
+
+    out = write_synth_study(tmp_path / "study", subject=3, motion="random", frames=3, views=views, flat=flat, seed=2,
+                            populations=population)
+    truth = json.loads((out / "truth.json").read_text())
+    cams = rebase_to_first_camera([read_calibration(out / "calibration" / f"cam{i + 1}.txt", name=f"cam{i + 1}")
+                                   for i in range(views)])
+    femur = load_mesh(out / "models" / "femur.ply")
+    tibia, fibula = load_mesh(out / "models" / "tibia.ply"), load_mesh(out / "models" / "fibula.ply")
+    # the fibula is rigidly attached to the tibia (same pose): register them as one model
+    shank = SurfaceMesh(np.vstack([tibia.vertices, fibula.vertices]),
+                        np.vstack([tibia.faces, fibula.faces + tibia.n_vertices]), name="tibia")
+    rng = np.random.default_rng(8)
+    opts = RegistrationOptions(edge_offset_px=0.0 if flat else 0.5)
+    for frame in truth["frames"]:
+        evidence = [frame_evidence(read_image(out / frame["files"][c.name]), c) for c in cams]
+        for name, mesh in (("femur", femur), ("tibia", shank)):
+            pose = Pose(np.array(frame["poses"][name]))
+            res = register_frame(mesh, evidence, _perturb(pose, rng, mm=(3, 3, 20)), options=opts)
+            px = max(_visible_px_err(mesh, cam, res.pose, pose) for cam in cams)
+            dt, dr = pose_distance(res.pose, pose)
+            print(f"{views} view(s){' flat' if flat else ''} frame {frame['index']} {name}: {px:.2f} px, "
+                  f"{dt:.2f} mm, {dr:.2f} deg, {res.seconds:.2f} s {res.flags}")
+            # a functional check; the accuracy benchmark with its targets is issue 3 item 7
+            assert px < 2.0 and dr < 1.5, (frame["index"], name, px, dr, res.flags)
+            if views == 2:
+                assert dt < 1.5, (frame["index"], name, dt)
