@@ -83,9 +83,6 @@ class CancelToken:
     def cancelled(self) -> bool:
         return self._event.is_set()
 
-    def __bool__(self) -> bool:  # ``if token:`` means "is cancelled" would be a trap: be explicit
-        raise TypeError("use token.cancelled")
-
 
 def check_cancelled(cancel: CancelToken | None, partial: Any = None) -> None:
     """Raise :class:`Cancelled` (carrying ``partial``) when ``cancel`` is set."""

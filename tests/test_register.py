@@ -330,8 +330,6 @@ def test_cancel_token_is_thread_safe_flag():
     assert token.cancelled
     token.reset()
     assert not token.cancelled
-    with pytest.raises(TypeError):
-        bool(token)
 
 
 # -- bad input -----------------------------------------------------------------------------------
