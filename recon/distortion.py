@@ -292,7 +292,7 @@ def _basis_vectors(points: np.ndarray, tree: cKDTree, spacing: float):
     a1 = _mean_axis(vecs[sel1])
     far = near(ang, math.atan2(a1[1], a1[0])) > np.radians(35)
     if far.sum() < 2:
-        raise GridMismatchError("the beads lie along one direction only: they do not form a 2-D grid")
+        raise DegenerateGridError("the beads lie along one line (one direction only): a distortion fit needs a 2-D grid")
     ang2 = ang[far]
     h2, e2 = np.histogram(ang2, bins=36, range=(0, np.pi))
     h2 = h2 + np.roll(h2, 1) + np.roll(h2, -1)
@@ -340,6 +340,12 @@ def match_grid(centres_px, spec: GridSpec | None = None, *, image_size=None, ori
     spacing = float(np.median(nn[:, 1]))
     if not spacing > 0:
         raise GridMismatchError("several detections coincide: not a bead grid")
+    # a single (possibly bent) row of beads: nothing deviates from the best line by a grid step
+    q = pts - pts.mean(axis=0)
+    across = np.abs(q @ np.linalg.svd(q, full_matrices=False)[2][1])
+    if np.percentile(across, 90) < 0.3 * spacing:
+        raise DegenerateGridError(f"the {n} beads found lie along one line (spacing {spacing:.1f} px, at most "
+                                  f"{across.max():.1f} px off it): a distortion fit needs a 2-D grid of beads")
     a1, a2 = _basis_vectors(pts, tree, spacing)
     origin = np.array([(w - 1) / 2.0, (h - 1) / 2.0]) if origin_px is None else np.asarray(origin_px, float)
     # the seed: a bead near the origin with at least 3 lattice neighbours where predicted
@@ -778,16 +784,15 @@ class DistortionCalibration:
         return self.warp.image_size
 
     def apply_to(self, camera: Camera) -> Camera:
-        """``camera`` with the Brown-Conrady distortion (which needs the same K as the fit)."""
-        if self.brown is None:
-            raise ValueError("this distortion calibration has no Brown-Conrady model (no intrinsics were given)")
+        """``camera`` with this distortion as Brown-Conrady coefficients: the stored ones when they
+        were fitted with ``camera``'s K, else coefficients refitted to the warp for its K."""
         if camera.image_size != tuple(self.image_size):
             raise ValueError(f"camera {camera.name!r} is {camera.width}x{camera.height} but the distortion was "
                              f"measured on {self.image_size[0]}x{self.image_size[1]} images")
-        if self.camera_K is not None and not np.allclose(camera.K, self.camera_K, rtol=1e-6, atol=1e-6):
-            brown = refit_brown_for_camera(self, camera)
-            return camera.with_distortion(brown)
-        return camera.with_distortion(self.brown)
+        same_k = self.camera_K is not None and np.allclose(camera.K, self.camera_K, rtol=1e-6, atol=1e-6)
+        if self.brown is not None and same_k:
+            return camera.with_distortion(self.brown)
+        return camera.with_distortion(refit_brown_for_camera(self, camera))
 
 
 def refit_brown_for_camera(cal: DistortionCalibration, camera: Camera, terms=("k1", "k2", "p1", "p2")) -> Distortion:

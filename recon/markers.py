@@ -543,17 +543,18 @@ def identify_markers(model_mm, cameras, detections, *, epipolar_px: float = 2.0,
         raise TooFewBeadsError(f"marker identification: {len(d1)} and {len(d2)} bead(s) detected in the two views; "
                                f"need at least {min_beads} in each")
     # candidate 3-D points from every pair of detections whose rays (nearly) meet
-    cand, pairs = [], []
-    for i, j in itertools.product(range(len(d1)), range(len(d2))):
-        X, miss = triangulate(cameras, np.stack([d1[i], d2[j]]))
-        if not np.all(np.isfinite(X)):
-            continue
-        err = max(np.linalg.norm(cameras[0].project(X[None])[0] - d1[i]),
-                  np.linalg.norm(cameras[1].project(X[None])[0] - d2[j]))
-        if err <= epipolar_px:
-            cand.append(X)
-            pairs.append((i, j))
-    cand = np.array(cand).reshape(-1, 3)
+    ii, jj = np.meshgrid(np.arange(len(d1)), np.arange(len(d2)), indexing="ij")
+    ii, jj = ii.ravel(), jj.ravel()
+    X, _ = triangulate(cameras, np.stack([d1[ii], d2[jj]], axis=1))
+    ok = np.all(np.isfinite(X), axis=1)
+    err = np.full(len(X), np.inf)
+    if ok.any():
+        e1 = np.linalg.norm(cameras[0].project(X[ok]) - d1[ii[ok]], axis=1)
+        e2 = np.linalg.norm(cameras[1].project(X[ok]) - d2[jj[ok]], axis=1)
+        err[ok] = np.maximum(e1, e2)
+    keep = err <= epipolar_px
+    cand = X[keep]
+    pairs = list(zip(ii[keep], jj[keep]))
     if len(cand) < min_beads:
         raise TooFewBeadsError(f"marker identification: only {len(cand)} detection pair(s) of the two views meet "
                                f"within {epipolar_px} px (epipolar test); need at least {min_beads}")
@@ -567,16 +568,20 @@ def identify_markers(model_mm, cameras, detections, *, epipolar_px: float = 2.0,
     tree = cKDTree(cand)
     best = (0, None, None, np.inf)
     for a, b, cc in tris[:12]:
-        for i, j, k in itertools.permutations(range(len(cand)), 3):
-            if (abs(dc[i, j] - dm[a, b]) > distance_tol_mm or abs(dc[i, k] - dm[a, cc]) > distance_tol_mm
-                    or abs(dc[j, k] - dm[b, cc]) > distance_tol_mm):
-                continue
-            pose, _ = horn(m[[a, b, cc]], cand[[i, j, k]])
-            dist, near = tree.query(pose.apply(m))
-            ok = dist <= 2 * distance_tol_mm
-            score = (int(ok.sum()), -float(np.sum(dist[ok] ** 2)))
-            if score > (best[0], -best[3]):
-                best = (score[0], pose, (ok, near), -score[1])
+        near_ab = np.abs(dc - dm[a, b]) <= distance_tol_mm
+        near_ac = np.abs(dc - dm[a, cc]) <= distance_tol_mm
+        near_bc = np.abs(dc - dm[b, cc]) <= distance_tol_mm
+        for i in range(len(cand)):
+            for j in np.nonzero(near_ab[i])[0]:
+                for k in np.nonzero(near_ac[i] & near_bc[j])[0]:
+                    if k == i or k == j or j == i:
+                        continue
+                    pose, _ = horn(m[[a, b, cc]], cand[[i, j, k]])
+                    dist, near = tree.query(pose.apply(m))
+                    inl = dist <= 2 * distance_tol_mm
+                    score = (int(inl.sum()), -float(np.sum(dist[inl] ** 2)))
+                    if score > (best[0], -best[3]):
+                        best = (score[0], pose, (inl, near), -score[1])
         if best[0] == len(m):
             break
     if best[1] is None or best[0] < min_beads:

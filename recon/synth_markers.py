@@ -16,7 +16,7 @@
   least ``min_separation_px`` apart in every view (so that their images never merge).
 * :func:`place_beads` -- tantalum/steel beads on a bone surface (glued on, as in Zhang's
   printed bones, or embedded ``depth_mm`` inside), spread by farthest-point sampling
-  over the part of the bone within ``region_mm`` of the joint.
+  over the part of the bone within ``region_mm`` of a point (the joint).
 
 All positions in mm; cameras from :mod:`recon.camera` (OpenCV frames).
 """
@@ -164,18 +164,19 @@ def calibration_cube(cameras, *, centre_mm=(0.0, 0.0, 800.0), size_mm: float = 8
 
 
 def place_beads(mesh: SurfaceMesh, n: int, *, seed: int = 0, diameter_mm: float = 2.0, depth_mm: float | None = None,
-                region_mm: float = 70.0, axis: int = 1) -> BeadSet:
+                region_mm: float = 70.0, centre_mm=(0.0, 0.0, 0.0)) -> BeadSet:
     """``n`` beads on (``depth_mm=None``: glued on the surface, centre one radius outside) or in
     (``depth_mm`` below the surface) ``mesh``, spread by farthest-point sampling over the vertices
-    within ``region_mm`` of the model origin along ``axis`` (the joint end of a bone in its
-    anatomical frame). Returns model-frame positions."""
+    within ``region_mm`` of ``centre_mm`` (default the model origin: in a bone's anatomical frame
+    the joint). Returns model-frame positions."""
     if int(n) < 1:
         raise ValueError(f"n must be >= 1, got {n}")
     v = mesh.vertices
     normals = vertex_normals(mesh)
-    sel = np.nonzero(np.abs(v[:, axis]) <= float(region_mm))[0]
+    sel = np.nonzero(np.linalg.norm(v - np.asarray(centre_mm, float), axis=1) <= float(region_mm))[0]
     if len(sel) < n:
-        sel = np.arange(len(v))
+        raise ValueError(f"only {len(sel)} vertices of {mesh.name!r} lie within {region_mm} mm of {list(centre_mm)}; "
+                         f"cannot place {n} beads")
     rng = np.random.default_rng(seed)
     chosen = [int(rng.choice(sel))]
     d = np.linalg.norm(v[sel] - v[chosen[0]], axis=1)

@@ -34,10 +34,37 @@ MayaCam 2.0 (as XMALab writes it)::
     tz
 
 with ``x_cam = R X_world + t`` in OpenCV's camera frame (x right, y down, z forward).
+
+Distortion model (``fluorokin-distortion`` JSON, written by ``fluorokin calibrate``): the
+image-intensifier distortion of one camera measured from bead-grid images
+(:class:`recon.distortion.DistortionCalibration`)::
+
+    {"format": "fluorokin-distortion", "version": 1, "camera": "cam1", "image_size": [640, 480],
+     "grid": {"rows": 11, "cols": 15, "pitch_mm": 15.0},
+     "brown_conrady": {"k1": ..., "k2": ..., "p1": ..., "p2": ..., "k3": ...,
+                       "camera_matrix": [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], "rms_px": ...},
+     "warp": {"method": "polynomial", "degree": 5, "neighbours": 12, "smoothing": 1.0,
+              "reject_sigma": 3.0, "n_images": 1, "fit_rms_px": ..., "inverse_rms_px": ...,
+              "control_distorted": [[u, v], ...], "control_ideal": [[u, v], ...], "inliers": [true, ...]},
+     "per_image": [{"beads_found": ..., "beads_matched": ..., ...}]}
+
+``brown_conrady`` (or null) is the parametric model (OpenCV's k1, k2, p1, p2, k3 in normalised
+coordinates of ``camera_matrix``) that :class:`recon.camera.Camera` applies; ``warp`` the
+non-parametric observed -> ideal pixel warp, rebuilt exactly from its control points.
+A calibration file ``X.txt`` with a sibling ``X.distortion.json`` is read with that
+distortion applied (:func:`read_calibration`, ``distortion="auto"``), so every command that
+reads calibrations (study import, overlay, register) sees it.
+
+Calibration-object files for ``fluorokin calibrate``: a bead grid is ``ROWSxCOLS@PITCH``
+(e.g. ``11x15@15`` or ``11x15@15mm``) or a JSON file ``{"rows": 11, "cols": 15,
+"pitch_mm": 15}``; a 3-D calibration object ("cube") is a JSON file ``{"points_mm":
+[[x, y, z], ...], "diameter_mm": 2.0}`` or a CSV/text file of ``x,y,z`` rows (mm, the
+object's own frame).
 """
 
 from __future__ import annotations
 
+import json
 import math
 import re
 from dataclasses import dataclass
@@ -52,8 +79,12 @@ from .atomic import atomic_write_text
 __all__ = [
     "CalibrationFileError", "JointTrackIntrinsics", "detect_calibration_format", "read_calibration",
     "read_jt_intcalib", "read_mayacam", "write_calibration", "write_jt_intcalib", "write_mayacam",
-    "calibration_info",
+    "calibration_info", "DISTORTION_FORMAT", "distortion_path_for", "distortion_to_dict", "distortion_from_dict",
+    "write_distortion", "read_distortion", "parse_grid_spec", "read_cube_spec", "write_cube_spec",
 ]
+
+DISTORTION_FORMAT = "fluorokin-distortion"
+DISTORTION_VERSION = 1
 
 
 class CalibrationFileError(ValueError):
@@ -92,6 +123,8 @@ def detect_calibration_format(path) -> str:
     first = next((line.strip() for line in text.splitlines() if line.strip()), "")
     if first.upper().startswith("JT_INTCALIB"):
         return "jt_intcalib"
+    if first.startswith("{") and DISTORTION_FORMAT in text[:2000]:
+        return "distortion"
     if re.search(r"^\s*camera matrix\s*$", text, re.IGNORECASE | re.MULTILINE):
         return "mayacam"
     raise CalibrationFileError(
@@ -180,24 +213,43 @@ def read_mayacam(path, name: str = "cam1") -> Camera:
     return Camera.from_K(K, int(size[0]), int(size[1]), world_to_camera=m, name=name)
 
 
-def read_calibration(path, image_size: tuple[int, int] | None = None, name: str = "cam1") -> Camera:
+def read_calibration(path, image_size: tuple[int, int] | None = None, name: str = "cam1",
+                     distortion="auto") -> Camera:
     """Read either format (detected from content) into a :class:`recon.Camera`.
 
     ``image_size`` (width, height) is needed for ``JT_INTCALIB``, which stores none;
     for MayaCam it is checked against the file's size when given.
+    ``distortion``: ``"auto"`` applies the Brown-Conrady model of a sibling distortion file
+    (``X.txt`` -> ``X.distortion.json``, see :func:`distortion_path_for`) when there is one;
+    a path applies that file; ``None`` reads the pinhole camera only.
     """
     fmt = detect_calibration_format(path)
+    if fmt == "distortion":
+        raise CalibrationFileError(f"{path}: a distortion model, not a camera calibration; give the MayaCam 2.0 or "
+                                   "JT_INTCALIB file it belongs to (it is applied from next to that file)")
     if fmt == "jt_intcalib":
         if image_size is None:
             raise CalibrationFileError(f"{path}: a JT_INTCALIB file has no image size; give the frame's width and height")
-        return read_jt_intcalib(path).camera(int(image_size[0]), int(image_size[1]), name=name)
-    camera = read_mayacam(path, name=name)
-    if image_size is not None and tuple(int(v) for v in image_size) != camera.image_size:
-        raise CalibrationFileError(
-            f"{path}: calibrated for {camera.width}x{camera.height} images, but the frame is "
-            f"{int(image_size[0])}x{int(image_size[1])}"
-        )
-    return camera
+        camera = read_jt_intcalib(path).camera(int(image_size[0]), int(image_size[1]), name=name)
+    else:
+        camera = read_mayacam(path, name=name)
+        if image_size is not None and tuple(int(v) for v in image_size) != camera.image_size:
+            raise CalibrationFileError(
+                f"{path}: calibrated for {camera.width}x{camera.height} images, but the frame is "
+                f"{int(image_size[0])}x{int(image_size[1])}"
+            )
+    if distortion is None or distortion is False:
+        return camera
+    dpath = distortion_path_for(path) if distortion == "auto" else Path(distortion)
+    if distortion == "auto" and not dpath.is_file():
+        return camera
+    cal = read_distortion(dpath)
+    if cal.brown is None and cal.warp is None:  # pragma: no cover - read_distortion refuses these
+        return camera
+    try:
+        return cal.apply_to(camera)
+    except ValueError as exc:
+        raise CalibrationFileError(f"{dpath}: {exc}") from None
 
 
 def _fmt(v: float) -> str:
@@ -236,6 +288,19 @@ def write_calibration(path, camera: Camera, fmt: str = "mayacam") -> Path:
 def calibration_info(path) -> dict:
     """What a calibration file holds, for ``fluorokin info``."""
     fmt = detect_calibration_format(path)
+    if fmt == "distortion":
+        cal = read_distortion(path)
+        b = cal.brown
+        return {
+            "format": "fluorokin distortion model",
+            "image_size": list(cal.image_size),
+            "warp": f"{cal.warp.method} (degree {cal.warp.degree}), {cal.warp.n_beads} beads from "
+                    f"{cal.warp.n_images} image(s), {cal.warp.n_rejected} rejected",
+            "warp_rms_px": cal.warp.fit_rms_px,
+            "brown_conrady": None if b is None else [b.k1, b.k2, b.p1, b.p2, b.k3],
+            "brown_rms_px": cal.brown_rms_px,
+            "grid": None if cal.grid is None else str(cal.grid),
+        }
     if fmt == "jt_intcalib":
         jt = read_jt_intcalib(path)
         return {
@@ -256,3 +321,183 @@ def calibration_info(path) -> dict:
         "viewing_direction": cam.viewing_direction.tolist(),
     }
 
+
+
+# ---------------------------------------------------------------------------------------------
+# Distortion models, grid and cube specifications (fluorokin calibrate)
+# ---------------------------------------------------------------------------------------------
+def distortion_path_for(calibration_path) -> Path:
+    """The distortion file that belongs to a calibration file: ``X.txt`` -> ``X.distortion.json``."""
+    p = Path(calibration_path)
+    return p.with_name(p.stem + ".distortion.json")
+
+
+def _floats(where, field: str, value, shape=None) -> np.ndarray:
+    try:
+        a = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise CalibrationFileError(f"{where}: {field} must be numbers") from None
+    if shape is not None and (a.ndim != len(shape) or any(s is not None and a.shape[i] != s for i, s in enumerate(shape))):
+        raise CalibrationFileError(f"{where}: {field} must have shape {shape}, got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise CalibrationFileError(f"{where}: {field} must be finite")
+    return a
+
+
+def distortion_to_dict(cal, camera: str | None = None) -> dict:
+    """A JSON-ready dict of a :class:`recon.distortion.DistortionCalibration` (the file's content)."""
+    w = cal.warp
+    b = cal.brown
+    return {
+        "format": DISTORTION_FORMAT,
+        "version": DISTORTION_VERSION,
+        "camera": camera,
+        "image_size": [int(v) for v in cal.image_size],
+        "grid": None if cal.grid is None else {"rows": int(cal.grid.rows), "cols": int(cal.grid.cols),
+                                               "pitch_mm": float(cal.grid.pitch_mm)},
+        "brown_conrady": None if b is None else {
+            "k1": float(b.k1), "k2": float(b.k2), "p1": float(b.p1), "p2": float(b.p2), "k3": float(b.k3),
+            "camera_matrix": np.asarray(cal.camera_K, float).tolist() if cal.camera_K is not None else None,
+            "rms_px": None if cal.brown_rms_px is None else float(cal.brown_rms_px),
+        },
+        "warp": {
+            "method": w.method, "degree": int(w.degree), "neighbours": int(w.neighbours),
+            "smoothing": float(w.smoothing), "reject_sigma": None if w.reject_sigma is None else float(w.reject_sigma),
+            "n_images": int(w.n_images), "fit_rms_px": float(w.fit_rms_px), "inverse_rms_px": float(w.inverse_rms_px),
+            "control_distorted": w.control_distorted.tolist(), "control_ideal": w.control_ideal.tolist(),
+            "inliers": [bool(v) for v in w.inliers],
+        },
+        "per_image": [{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in d.items()}
+                      for d in cal.per_image],
+    }
+
+
+def distortion_from_dict(d: dict, where: str = "distortion model"):
+    """The inverse of :func:`distortion_to_dict` (checks the content; errors name ``where`` and the field)."""
+    from recon.camera import Distortion
+    from recon.distortion import WARP_METHODS, DistortionCalibration, GridSpec, GridWarp
+
+    if not isinstance(d, dict) or d.get("format") != DISTORTION_FORMAT:
+        raise CalibrationFileError(f"{where}: not a {DISTORTION_FORMAT} model")
+    if int(d.get("version", 0)) > DISTORTION_VERSION:
+        raise CalibrationFileError(f"{where}: version {d.get('version')} is newer than this fluorokin reads "
+                                   f"({DISTORTION_VERSION})")
+    size = _floats(where, "image_size", d.get("image_size"), (2,))
+    w = d.get("warp")
+    if not isinstance(w, dict):
+        raise CalibrationFileError(f"{where}: the warp is missing")
+    if w.get("method") not in WARP_METHODS:
+        raise CalibrationFileError(f"{where}: warp method {w.get('method')!r} is not one of {', '.join(WARP_METHODS)}")
+    src = _floats(where, "warp control_distorted", w.get("control_distorted"), (None, 2))
+    dst = _floats(where, "warp control_ideal", w.get("control_ideal"), (len(src), 2))
+    inl = w.get("inliers")
+    inliers = None if inl is None else np.asarray(inl, bool)
+    if inliers is not None and inliers.shape != (len(src),):
+        raise CalibrationFileError(f"{where}: warp inliers must have one flag per control point")
+    try:
+        warp = GridWarp(w["method"], (int(size[0]), int(size[1])), src, dst, degree=int(w.get("degree", 5)),
+                        neighbours=int(w.get("neighbours", 12)), smoothing=float(w.get("smoothing", 1.0)),
+                        reject_sigma=w.get("reject_sigma", 3.0), n_images=int(w.get("n_images", 1)), inliers=inliers)
+    except ValueError as exc:
+        raise CalibrationFileError(f"{where}: the warp cannot be rebuilt ({exc})") from None
+    b = d.get("brown_conrady")
+    brown = K = brown_rms = None
+    if b is not None:
+        coeff = {k: float(_floats(where, f"brown_conrady {k}", b.get(k, 0.0), ())) for k in ("k1", "k2", "p1", "p2", "k3")}
+        brown = Distortion(**coeff)
+        K = None if b.get("camera_matrix") is None else _floats(where, "brown_conrady camera_matrix",
+                                                                   b["camera_matrix"], (3, 3))
+        brown_rms = b.get("rms_px")
+    g = d.get("grid")
+    grid = None
+    if g is not None:
+        try:
+            grid = GridSpec(int(g["rows"]), int(g["cols"]), float(g["pitch_mm"]))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CalibrationFileError(f"{where}: bad grid specification ({exc})") from None
+    return DistortionCalibration(warp, brown, K, brown_rms, tuple(d.get("per_image") or ()), grid)
+
+
+def write_distortion(path, cal, camera: str | None = None) -> Path:
+    """Write a distortion model as ``fluorokin-distortion`` JSON (atomically)."""
+    return atomic_write_text(path, json.dumps(distortion_to_dict(cal, camera), indent=1) + "\n")
+
+
+def read_distortion(path):
+    """Read a ``fluorokin-distortion`` JSON file into a :class:`recon.distortion.DistortionCalibration`."""
+    text = _read_text(path)
+    try:
+        d = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise CalibrationFileError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    return distortion_from_dict(d, where=str(path))
+
+
+_GRID_RE = re.compile(r"^\s*(\d+)\s*[xX*]\s*(\d+)\s*@\s*([0-9.eE+-]+)\s*(mm)?\s*$")
+
+
+def parse_grid_spec(text):
+    """A :class:`recon.distortion.GridSpec` from ``ROWSxCOLS@PITCH[mm]`` or a JSON file
+    ``{"rows", "cols", "pitch_mm"}``."""
+    from recon.distortion import GridSpec
+
+    s = str(text)
+    m = _GRID_RE.match(s)
+    if m:
+        return GridSpec(int(m.group(1)), int(m.group(2)), float(m.group(3)))
+    p = Path(s)
+    if p.is_file():
+        try:
+            d = json.loads(_read_text(p))
+            return GridSpec(int(d["rows"]), int(d["cols"]), float(d["pitch_mm"]))
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+            raise CalibrationFileError(f"{p}: a grid specification file must be JSON with rows, cols and pitch_mm "
+                                       f"({type(exc).__name__}: {exc})") from None
+    raise CalibrationFileError(f"grid specification {s!r}: expected ROWSxCOLS@PITCH_MM (e.g. 11x15@15) or a JSON file "
+                               "with rows, cols and pitch_mm")
+
+
+def read_cube_spec(path) -> tuple[np.ndarray, float | None]:
+    """A 3-D calibration object: ``(points_mm (N, 3), diameter_mm or None)`` from JSON
+    (``points_mm``, optional ``diameter_mm``) or a CSV/text file of ``x,y,z`` rows."""
+    p = Path(path)
+    text = _read_text(p)
+    if text.lstrip().startswith("{"):
+        try:
+            d = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise CalibrationFileError(f"{p}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+        if "points_mm" not in d:
+            raise CalibrationFileError(f"{p}: a calibration-object file needs 'points_mm' ([[x, y, z], ...] in mm)")
+        pts = _floats(p, "points_mm", d["points_mm"], (None, 3))
+        diameter = d.get("diameter_mm")
+        diameter = None if diameter is None else float(_floats(p, "diameter_mm", diameter, ()))
+    else:
+        rows = []
+        for k, line in enumerate(text.splitlines()):
+            line = line.strip()
+            if not line or line.startswith("#"):
+                continue
+            parts = [t for t in re.split(r"[\s,;]+", line) if t]
+            try:
+                vals = [float(t) for t in parts]
+            except ValueError:
+                if not rows:  # a header line
+                    continue
+                raise CalibrationFileError(f"{p}: line {k + 1} is not three numbers x,y,z: {line[:60]!r}") from None
+            if len(vals) != 3:
+                raise CalibrationFileError(f"{p}: line {k + 1} has {len(vals)} values, expected x,y,z")
+            rows.append(vals)
+        pts = _floats(p, "bead coordinates", rows, (None, 3)) if rows else np.zeros((0, 3))
+        diameter = None
+    if len(pts) < 6:
+        raise CalibrationFileError(f"{p}: {len(pts)} bead(s); a calibration object needs at least 6")
+    return pts, diameter
+
+
+def write_cube_spec(path, points_mm, diameter_mm: float | None = None) -> Path:
+    """Write a calibration object as JSON (the format :func:`read_cube_spec` reads)."""
+    d = {"points_mm": np.asarray(points_mm, float).tolist()}
+    if diameter_mm is not None:
+        d["diameter_mm"] = float(diameter_mm)
+    return atomic_write_text(path, json.dumps(d, indent=1) + "\n")

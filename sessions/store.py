@@ -267,6 +267,9 @@ _TABLES = {
     "meshes": (("id",), ("bone", "role", "path", "sha256", "n_vertices", "shape_result_id", "revision", "who", "at")),
     "models": (("bone",), ("position", "kind", "spec", "path", "sha256", "n_vertices", "n_faces", "landmarks_json",
                            "acs_json", "acs_method")),
+    # calibration / distortion changes after the import (Study.set_camera) are events too
+    "cameras": (("name",), ("position", "native", "calibration_file", "calibration_sha256", "calibration_format",
+                            "camera_json", "source")),
 }
 _BOOKKEEPING = ("revision", "who", "at")
 
@@ -295,14 +298,20 @@ def _blob_matrix(blob: bytes) -> np.ndarray:
 # ---------------------------------------------------------------------------------------------
 # Camera (de)serialisation
 # ---------------------------------------------------------------------------------------------
-def camera_to_json(camera: Camera) -> str:
+def camera_to_json(camera: Camera, distortion_model: dict | None = None) -> str:
+    """The camera record's JSON. ``distortion`` holds the Brown-Conrady coefficients the camera
+    applies; ``distortion_model`` (optional) the full measured model as
+    :func:`sessions.calibration.distortion_to_dict` writes it (grid warp, statistics)."""
     d = camera.distortion
-    return json.dumps({
+    out = {
         "name": camera.name, "width": camera.width, "height": camera.height, "fx": camera.fx, "fy": camera.fy,
         "cx": camera.cx, "cy": camera.cy, "skew": camera.skew, "pixel_pitch_mm": camera.pixel_pitch_mm,
         "world_to_camera": np.asarray(camera.world_to_camera).tolist(),
-        "distortion": None if d is None else [d.k1, d.k2, d.p1, d.p2, d.k3],
-    })
+        "distortion": None if d is None else [float(d.k1), float(d.k2), float(d.p1), float(d.p2), float(d.k3)],
+    }
+    if distortion_model is not None:
+        out["distortion_model"] = distortion_model
+    return json.dumps(out)
 
 
 def camera_from_json(text: str) -> Camera:
@@ -585,6 +594,8 @@ class Study:
         return None if row is None else dict(zip(values, row))
 
     def _apply_row(self, table: str, key: tuple, row: dict | None) -> None:
+        if table == "cameras":
+            self._camera_cache = None
         keys, values = _TABLES[table]
         where = " AND ".join(f"{k} = ?" for k in keys)
         if row is None:
@@ -651,6 +662,96 @@ class Study:
         """``"jointtrack"`` or ``"opencv"``: the frame poses given 'in this camera' are expressed in."""
         self.camera(name)
         return self.conn.execute("SELECT native FROM cameras WHERE name = ?", (name,)).fetchone()[0]
+
+    def distortion_model(self, name: str):
+        """The measured distortion of camera ``name`` (a
+        :class:`recon.distortion.DistortionCalibration`, see :meth:`set_camera`), or None."""
+        self.camera(name)
+        text = self.conn.execute("SELECT camera_json FROM cameras WHERE name = ?", (name,)).fetchone()[0]
+        d = json.loads(text).get("distortion_model")
+        if d is None:
+            return None
+        from .calibration import distortion_from_dict
+
+        return distortion_from_dict(d, where=f"{self.folder}: camera {name!r}")
+
+    def set_camera(self, name: str, camera: Camera | None = None, *, distortion=None, clear_distortion: bool = False,
+                   source: str | None = None, who: str | None = None) -> int:
+        """Replace camera ``name``'s calibration and/or distortion (one undoable event).
+
+        ``camera``: new intrinsics/extrinsics (world = camera 1, as every camera of the study);
+        None keeps the stored ones. ``distortion``: a
+        :class:`recon.distortion.DistortionCalibration` measured on this camera's frames: its
+        Brown-Conrady model (refitted to this camera's K if it was fitted with another) becomes
+        the camera's distortion -- so every consumer of :meth:`cameras` (overlay, registration,
+        viewer) projects through it onto the raw frames -- and the whole model (grid warp,
+        statistics) is kept with the camera record (:meth:`distortion_model`).
+        ``clear_distortion`` removes both. Returns the event id.
+        """
+        with self.transaction(f"calibrate {name}", who) as tx:
+            before = tx.read("cameras", (name,))
+            if before is None:
+                raise StudyError(f"{self.folder}: no camera {name!r} (cameras: {', '.join(self.camera_names()) or 'none'})")
+            record = json.loads(before["camera_json"])
+            current = camera_from_json(before["camera_json"])
+            new = current if camera is None else camera
+            if camera is not None:
+                if (new.width, new.height) != (current.width, current.height):
+                    raise StudyError(f"{self.folder}: camera {name!r} has {current.width}x{current.height} frames; "
+                                     f"the new calibration is for {new.width}x{new.height}")
+                from dataclasses import replace as _replace
+
+                from recon.camera import JOINTTRACK_TO_OPENCV
+
+                new = _replace(new, name=name)
+                first = self.camera_names()[0] == name
+                if first and not (np.allclose(new.world_to_camera, np.eye(4), atol=1e-9)
+                                  or np.allclose(new.world_to_camera, JOINTTRACK_TO_OPENCV, atol=1e-9)):
+                    raise StudyError(f"{self.folder}: camera {name!r} is camera 1, whose frame is the study's world: "
+                                     "its new calibration must have identity extrinsics (rebase the rig to it first)")
+            model = record.get("distortion_model")
+            if clear_distortion:
+                new, model = new.with_distortion(None), None
+            elif distortion is not None:
+                from .calibration import distortion_to_dict
+
+                try:
+                    new = distortion.apply_to(new.with_distortion(None))
+                except ValueError as exc:
+                    raise StudyError(f"{self.folder}: camera {name!r}: {exc}") from None
+                model = distortion_to_dict(distortion, name)
+            elif camera is not None and current.distortion is not None and new.distortion is None:
+                new = new.with_distortion(current.distortion)  # a new geometry keeps the measured distortion
+            after = {**before, "camera_json": camera_to_json(new, model)}
+            if source:
+                after["source"] = str(source)
+            tx.write("cameras", (name,), after, stamp=False)
+            what = []
+            if camera is not None:
+                what.append(f"calibration f={new.fx:.1f} px")
+            if clear_distortion:
+                what.append("distortion removed")
+            elif distortion is not None:
+                d = new.distortion
+                what.append(f"distortion k1={d.k1:.4g} k2={d.k2:.4g} p1={d.p1:.3g} p2={d.p2:.3g} "
+                            f"({distortion.warp.method} warp, {distortion.warp.n_beads} beads)")
+            tx.note(f"camera {name}: " + (", ".join(what) or "unchanged"))
+        return tx.event_id
+
+    def read_frame_undistorted(self, camera: str, frame: int, check_hash: bool = True):
+        """``(image, pinhole camera)``: the frame resampled onto the ideal (pinhole) pixel grid -- by
+        the measured grid warp when the camera has one (:meth:`set_camera`), else by its
+        Brown-Conrady distortion -- and the camera without distortion that goes with it."""
+        from recon.distortion import undistort_image
+
+        image = self.read_frame(camera, frame, check_hash=check_hash)
+        cam = self.camera(camera)
+        model = self.distortion_model(camera)
+        if model is not None:
+            return undistort_image(image, model.warp), cam.with_distortion(None)
+        if cam.distortion is None or cam.distortion.is_identity:
+            return image, cam
+        return undistort_image(image, cam), cam.with_distortion(None)
 
     def bones(self) -> list[str]:
         return [r[0] for r in self.conn.execute("SELECT bone FROM models ORDER BY position")]
@@ -1099,8 +1200,10 @@ class Study:
                 "SELECT name, native, calibration_format, calibration_file FROM cameras ORDER BY position"):
             cam = self.camera(name)
             n = self.conn.execute("SELECT count(*) FROM frame_files WHERE camera = ?", (name,)).fetchone()[0]
+            d = cam.distortion
             cams.append({"name": name, "frames": n, "image_size": [cam.width, cam.height], "calibration": cal,
-                         "calibration_format": fmt, "pose_frame": native})
+                         "calibration_format": fmt, "pose_frame": native,
+                         "distortion": None if d is None or d.is_identity else [d.k1, d.k2, d.p1, d.p2, d.k3]})
         bones = []
         for bone in self.bones():
             m = self.model(bone)

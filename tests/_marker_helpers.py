@@ -56,22 +56,37 @@ def grid_scene(with_bone: bool = True, seed: int = 0) -> GridScene:
 
 
 @dataclass(frozen=True, eq=False)
-class CubeScene:
+class RigScene:
+    """A biplane rig with pincushion: per camera a bead-grid exposure and a cube exposure."""
+
     cameras: list
-    cube_world: BeadSet
+    grid_images: list
+    cube_images: list
     object_to_world: np.ndarray
     points_object: np.ndarray
-    images: list
 
 
 @lru_cache(maxsize=None)
-def cube_scene() -> CubeScene:
-    """A biplane exposure of a 40-bead calibration cube (pinhole cameras, no soft tissue)."""
-    cams = cameras(2, distortion=None)
-    cube = calibration_cube(cams, n_beads=40, size_mm=80.0, seed=3)
+def rig_scene() -> RigScene:
+    cams = cameras(2)
+    quiet = SynthSettings(soft_tissue=None)
+    grids = [bead_image(c, grid_plate(c), quiet, rng=10 + k).image for k, c in enumerate(cams)]
+    cube = calibration_cube(cams, n_beads=40, size_mm=120.0, seed=5)
     t = np.eye(4)
-    t[:3, :3] = Rotation.from_euler("xyz", [10, 20, 5], degrees=True).as_matrix()
+    t[:3, :3] = Rotation.from_euler("xyz", [-5, 15, 10], degrees=True).as_matrix()
     t[:3, 3] = [0.0, 0.0, 800.0]
     obj = (cube.positions_mm - t[:3, 3]) @ t[:3, :3]
-    images = [bead_image(c, cube, SynthSettings(soft_tissue=None), rng=k).image for k, c in enumerate(cams)]
-    return CubeScene(cams, cube, t, obj, images)
+    cubes = [bead_image(c, cube, quiet, rng=20 + k).image for k, c in enumerate(cams)]
+    return RigScene(cams, grids, cubes, t, obj)
+
+
+def nominal_camera(camera, object_to_world, *, deg=(2.0, -2.0, 1.5), mm=(5.0, -4.0, 15.0), focal=1.03):
+    """An approximate (pinhole) camera in the calibration object's frame: the true one perturbed."""
+    from recon.camera import Camera
+
+    off = np.eye(4)
+    off[:3, :3] = Rotation.from_euler("xyz", deg, degrees=True).as_matrix()
+    off[:3, 3] = mm
+    return Camera(camera.width, camera.height, camera.fx * focal, camera.fy * focal, camera.cx + 5, camera.cy - 5,
+                  world_to_camera=off @ camera.world_to_camera @ object_to_world, name=camera.name,
+                  pixel_pitch_mm=camera.pixel_pitch_mm)

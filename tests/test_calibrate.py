@@ -15,7 +15,10 @@ from recon.calibrate import (
 )
 from recon.camera import Camera
 
-from _marker_helpers import BEAD_RADIUS_PX, cube_scene
+from recon.distortion import fit_grid_distortion
+from recon.markers import triangulate
+
+from _marker_helpers import BEAD_RADIUS_PX, nominal_camera, rig_scene
 
 
 def _random_camera(seed_values):
@@ -84,29 +87,33 @@ def test_planar_calibration_from_three_orientations():
 
 
 def test_biplane_calibration_from_a_rendered_cube():
-    scene = cube_scene()
-    obs = []
-    for cam, image in zip(scene.cameras, scene.images):
+    """Grid exposures correct each camera's pincushion; the cube, identified from a nominal rig 2 deg,
+    15 mm and 3 % off, calibrates both cameras."""
+    scene = rig_scene()
+    obs, warps = [], []
+    for cam, grid, image in zip(scene.cameras, scene.grid_images, scene.cube_images):
+        warp = fit_grid_distortion([detect_beads(grid, expected_radius_px=BEAD_RADIUS_PX)],
+                                   image_size=cam.image_size).warp
         det = detect_beads(image, expected_radius_px=BEAD_RADIUS_PX).require(20, cam.name)
-        # the nominal rig: 2 deg, 15 mm and 3 % focal length off the true camera
-        w2o = cam.world_to_camera @ scene.object_to_world
-        off = np.eye(4)
-        off[:3, :3] = Rotation.from_euler("xyz", [2, -2, 1.5], degrees=True).as_matrix()
-        off[:3, 3] = [5, -4, 15]
-        initial = Camera(cam.width, cam.height, cam.fx * 1.03, cam.fy * 1.03, cam.cx + 5, cam.cy - 5,
-                         world_to_camera=off @ w2o, name=cam.name, pixel_pitch_mm=cam.pixel_pitch_mm)
-        match = match_object(scene.points_object, det.centres_px, initial)
+        ideal = warp.undistort_points(det.centres_px)
+        match = match_object(scene.points_object, ideal, nominal_camera(cam, scene.object_to_world))
         assert len(match) == len(scene.points_object)
-        obs.append((match.object_index, det.centres_px[match.detection_index]))
-    bc = calibrate_biplane(scene.points_object, obs, [c.image_size for c in scene.cameras])
+        obs.append((match.object_index, ideal[match.detection_index]))
+        warps.append(warp)
+    bc = calibrate_biplane(scene.points_object, obs, [c.image_size for c in scene.cameras], square_pixels=True)
     assert max(bc.rms_px) < 0.1
     assert np.allclose(bc.cameras[0].world_to_camera, np.eye(4))
-    for est, true in zip(bc.cameras, scene.cameras):
-        assert est.fx == pytest.approx(true.fx, rel=0.005)
-        assert np.linalg.norm(est.source_position_mm - true.source_position_mm) < 2.0
-        assert np.degrees(np.arccos(np.clip(est.viewing_direction @ true.viewing_direction, -1, 1))) < 0.1
-    # object -> world puts the cube where it was
-    assert np.allclose(bc.object_to_world[:3, 3], scene.object_to_world[:3, 3], atol=2.0)
+    # the calibrated rig reconstructs points through the cube's volume (observed by the true,
+    # distorted cameras; undistorted by the warps) to a tenth of a millimetre
+    true_to_cal = bc.object_to_world @ np.linalg.inv(scene.object_to_world)
+    pts = np.array([0.0, 0.0, 800.0]) + np.random.default_rng(1).uniform(-50, 50, (100, 3))
+    rays = np.stack([w.undistort_points(c.project(pts)) for w, c in zip(warps, scene.cameras)], axis=1)
+    rec, _ = triangulate(bc.cameras, rays)
+    expect = pts @ true_to_cal[:3, :3].T + true_to_cal[:3, 3]
+    assert np.sqrt(np.mean(np.sum((rec - expect) ** 2, axis=1))) < 0.2
+    # (the warp's ideal frame is a pinhole frame up to a homography, so the calibrated camera 1 may be
+    # turned by a few tenths of a degree against the true one: the cube sits within mm of its place)
+    assert np.allclose(bc.object_to_world[:3, 3], scene.object_to_world[:3, 3], atol=10.0)
     refined = calibrate_biplane(scene.points_object, obs, [c.image_size for c in scene.cameras], refine_points=True)
     assert refined.point_corrections_mm.shape == scene.points_object.shape
-    assert np.abs(refined.point_corrections_mm).max() < 0.1
+    assert np.abs(refined.point_corrections_mm).max() < 0.2

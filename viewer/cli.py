@@ -144,6 +144,10 @@ def cmd_bench(args) -> int:
 
     if args.what == "render":
         report, table = bench.bench_render(runs=args.runs), bench.format_table
+    elif args.what == "markers":  # calibration and marker-based registration (issue 7)
+        from sessions import bench_markers
+
+        report, table = bench_markers.bench_markers(runs=args.runs), bench_markers.format_table
     elif args.what == "shape":  # the 3-D parts: shape models and template deformation
         from sessions import bench_shape
 
@@ -247,7 +251,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_overlay)
 
     p = sub.add_parser("bench", help="benchmarks: a readable table and a JSON report")
-    p.add_argument("what", choices=["render", "session", "shape"])
+    p.add_argument("what", choices=["render", "session", "shape", "markers"])
     p.add_argument("--runs", type=int, default=20)
     p.add_argument("--out", help="JSON report path (default: bench-WHAT.json)")
     p.set_defaults(func=cmd_bench)
@@ -257,6 +261,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_view_parser(sub)
     from sessions.register_cmd import add_register_parser
     add_register_parser(sub)
+    from sessions.calibrate_cmd import add_calibrate_parser
+    add_calibrate_parser(sub)
     return parser
 
 
