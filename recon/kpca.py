@@ -54,6 +54,18 @@ mm). The paper's "assuming that the training patterns span an m-dimensional spac
 this truncation; ``rank_tol`` (default 0.01, relative to the largest singular value)
 sets it.
 
+Implementation of Eq. 10: the SVD is not formed on the (3N, n) matrix. The centred
+neighbours' Gram matrix ``(X H)'(X H) = V Lambda^2 V'`` follows from their squared
+distances by classical scaling (``-1/2 H D H``), and ``U z = X H (V Lambda^-1 z)``, so
+the pre-image is a combination of the n neighbours (same result, ~10 ms instead of
+~40 ms for the femur). Through the Gram matrix the singular values carry about 1e-8
+relative noise, so ``rank_tol`` below ~1e-6 is meaningless.
+
+Degenerate widths: with sigma far below the distances between shapes (sigma = 1 mm here)
+every off-diagonal kernel value underflows towards 0, Eq. 9 gives the same distance to
+every training shape and the pre-image is a point equidistant from the neighbours (tens
+of mm off); the paper likewise reports its extreme sigmas as unusable.
+
 Limits (``sigma -> infinity``): ``Kc -> Xc Xc' / (N sigma^2)``, so the eigenvectors and
 compactness become linear PCA's and ``theta_k -> score_k / (sigma sqrt(N))``; with all
 training shapes as neighbours the pre-image of a projection then equals linear PCA's

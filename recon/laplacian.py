@@ -39,6 +39,14 @@ d'_i" of the paper's text: with "affine" an affine deformation of the whole mesh
 reproduced exactly from four or more non-coplanar anchors; with "none" only translations
 are.
 
+Measured on the population (``fluorokin bench shape``): mean femur -> 10 held-out subjects,
+point-to-surface mean over the vertices in both images 3.2 mm at the known pose, 0.61-0.65
+mm after the alignment, 0.43 mm after one SOM + Laplacian pass with a 90 deg ML/AP pair
+(0.57 mm with the synthetic fluoroscope's 75 deg oblique pair), 0.35 / 0.51 mm with
+closest-point correspondences. With contours already ~1 px apart the SOM slides points
+along the outline and is the weaker correspondence; for larger mismatches (a sphere
+template on an ellipsoid, tests) it is the better one.
+
 User-edited contours are accepted as they are drawn: per camera a list of polylines
 (arrays (k, 2), pixels, column-row), resampled to 1 px (:func:`recon.som.contour_points`).
 """

@@ -29,6 +29,32 @@ engine; this module reports the 3-D parts only.
 Caveat: the population's subjects are 10-mode PCA reconstructions, so linear PCA with 10
 components rebuilds held-out subjects almost exactly (what remains is the rigid
 alignment's residue); the component sweep is the informative part.
+
+Measured (full run, ``loo_every=1``: 314 folds; 2 busy cores, 19 min)
+--------------------------------------------------------------------
+* Compactness: PCA's first mode (size) holds 99.6 % (femur) / 99.7 % (tibia) of the
+  variance; KPCA's first axis 1.7 % (sigma 1) ... 98.6 % (sigma 200) -- KPCA is more
+  compact the wider the kernel, never more than PCA.
+* Leave-one-out RMS, femur, k = 1 / 3 / 5 / 10 components: PCA 1.54 / 0.79 / 0.47 / 0.06
+  mm; best KPCA (sigma 200) 1.76 / 0.96 / 0.60 / 0.20; sigma 50: 5.6 / 1.6 / 1.0 / 0.41;
+  sigma 1 and 10 unusable (tens of mm). Tibia: PCA 1.04 / 0.58 / 0.37 / 0.05, KPCA
+  sigma 200 1.14 / 0.70 / 0.46 / 0.09. Held-out subjects alike.
+  **KPCA does not beat PCA on this population at any number of components or sigma**:
+  the population is one dominant size mode plus small linear modes (it *is* a linear
+  model), with none of the clusters the paper argues from.
+* Best 3-D-to-3-D fit to the 10 held-out subjects (rigid + shape, RMS eq. 19): PCA 10
+  components 0.04 mm (femur and tibia; trivially small, see the caveat), 5 components
+  0.38 / 0.32 mm; KPCA sigma 200, 10 components 0.16 / 0.06 mm, 5 components 0.45 /
+  0.41 mm. The paper's 0.6-0.7 mm is for real CT meshes, which this population cannot
+  provide.
+* Laplacian deformation of the mean femur to 10 held-out subjects' simulated outlines
+  (point-to-surface over the vertices both images see, mean / RMS / max mm): template
+  at the known pose 3.23 / 3.69 / 6.95; after the similarity alignment 0.61-0.65 / 0.77-0.80;
+  after one SOM + Laplacian pass 0.57 / 0.76 / 2.76 (75 deg oblique pair, 7 of 10
+  subjects improved) and 0.43 / 0.61 / 2.75 (90 deg ML/AP pair, 9 of 10); with
+  closest-point correspondences 0.51 / 0.66 / 2.06 and 0.35 / 0.51 / 2.17 (10 of 10
+  improved). Eq. 19 over the whole femur stays at 9.7 mm: the shaft and head are outside
+  both images and follow the similarity's scale. About 0.6-2 s per case.
 """
 
 from __future__ import annotations
