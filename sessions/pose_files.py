@@ -20,7 +20,7 @@ from recon.pose import Pose
 from .atomic import atomic_write_text
 
 __all__ = [
-    "PoseFileError", "read_jts_rows", "read_jts", "write_jts", "read_tra", "write_tra",
+    "PoseFileError", "parse_jt_euler312", "read_jts_rows", "read_jts", "write_jts", "read_tra", "write_tra",
 ]
 
 JTS_HEADER = "JT_EULER_312"
@@ -30,6 +30,20 @@ _JTS_COLUMNS = "          x_tran,          y_tran,          z_tran,             
 
 class PoseFileError(ValueError):
     """A pose file that cannot be used; the message names the file, line and field."""
+
+
+def parse_jt_euler312(text: str, what: str = "pose") -> Pose:
+    """``"x,y,z,zrot,xrot,yrot"`` (mm, deg; JointTrack JT_EULER_312) -> :class:`Pose`, as typed on a command line."""
+    parts = [p for p in str(text).replace(" ", "").split(",") if p]
+    if len(parts) != 6:
+        raise PoseFileError(f"{what} {text!r}: expected 6 comma-separated numbers x,y,z,zrot,xrot,yrot (mm, deg)")
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        raise PoseFileError(f"{what} {text!r}: every value must be a number") from None
+    if not all(math.isfinite(v) for v in values):
+        raise PoseFileError(f"{what} {text!r}: values must be finite")
+    return Pose.from_jt_euler312(*values)
 
 
 def _lines(path) -> list[str]:

@@ -89,21 +89,6 @@ def _stderr_progress(progress) -> None:
     print(f"  {progress.iteration:4d}  {progress.stage:40s}  cost {progress.cost:.5g}", file=sys.stderr)
 
 
-def _parse_pose(text: str):
-    from recon.pose import Pose
-
-    parts = [p for p in str(text).replace(" ", "").split(",") if p]
-    if len(parts) != 6:
-        raise ValueError(f"--init {text!r}: expected 6 comma-separated numbers x,y,z,zrot,xrot,yrot (mm, deg)")
-    try:
-        values = [float(p) for p in parts]
-    except ValueError:
-        raise ValueError(f"--init {text!r}: every value must be a number") from None
-    if not all(abs(v) < float("inf") for v in values):
-        raise ValueError(f"--init {text!r}: values must be finite")
-    return Pose.from_jt_euler312(*values)
-
-
 def _parse_canny(text):
     if text is None:
         return None
@@ -135,6 +120,7 @@ def run_register(*, images, calibrations, models, inits, method="auto", fit_scal
     from sessions.calibration import detect_calibration_format, read_calibration
     from sessions.images import read_image
     from sessions.models import load_mesh
+    from sessions.pose_files import parse_jt_euler312
 
     if method == "cubic":
         raise ValueError("--method cubic (Fregly's univariate cubic-fit search) is not implemented yet; "
@@ -155,7 +141,7 @@ def run_register(*, images, calibrations, models, inits, method="auto", fit_scal
     cams = rebase_to_first_camera(cams)
     names = _model_names(models)
     meshes = {n: load_mesh(p, kind="other", name=n) for n, p in zip(names, models)}
-    init = {n: _parse_pose(t) for n, t in zip(names, inits)}
+    init = {n: parse_jt_euler312(t, "--init") for n, t in zip(names, inits)}
     ev_kwargs = {}
     if sigma_px is not None:
         ev_kwargs["sigma_px"] = float(sigma_px)

@@ -23,18 +23,9 @@ class CommandError(Exception):
 
 def parse_pose(text: str):
     """``x,y,z,zrot,xrot,yrot`` (mm, deg, JointTrack JT_EULER_312) -> :class:`recon.Pose`."""
-    from recon.pose import Pose
+    from sessions.pose_files import parse_jt_euler312
 
-    parts = [p for p in text.replace(" ", "").split(",") if p]
-    if len(parts) != 6:
-        raise CommandError(f"pose {text!r}: expected 6 comma-separated numbers x,y,z,zrot,xrot,yrot (mm, deg)")
-    try:
-        values = [float(p) for p in parts]
-    except ValueError:
-        raise CommandError(f"pose {text!r}: every value must be a number") from None
-    if not all(abs(v) < float("inf") for v in values):
-        raise CommandError(f"pose {text!r}: values must be finite")
-    return Pose.from_jt_euler312(*values)
+    return parse_jt_euler312(text, "--pose")
 
 
 def _join_negative_pose_values(argv: list[str]) -> list[str]:
