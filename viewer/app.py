@@ -119,6 +119,7 @@ class RunState:
     result: object = None
     costs: list = field(default_factory=list)
     stages: list = field(default_factory=list)
+    options: object = None
     score_before: float | None = None
     score_after: float | None = None
 
@@ -461,6 +462,9 @@ class FluorokinApp:
 
     def _build_optimise_tab(self, gui) -> None:
         self.g_opt_bones = {b: gui.add_checkbox(f"optimise {b}", b in self.default_optimise) for b in self.bones}
+        self.g_starts = gui.add_dropdown("Starts", ("auto", "single", "mirror"), initial_value="auto",
+                                         hint="auto: the seed plus out-of-plane tilts and the mirror pose (robust); "
+                                              "single: the seed only (fast, for tracking smooth motion)")
         self.g_optimise = gui.add_button("Optimise this frame", color="green")
         self.g_track = gui.add_button_group("Track", ("◀ backward", "forward ▶"))
         self.g_cancel = gui.add_button("Cancel", color="red", disabled=True)
@@ -1049,7 +1053,7 @@ class FluorokinApp:
                 self._notify(client, "Nothing to track", f"no frames {kind} of frame {frame}")
                 return None
             run = RunState(kind, frame, bones, CancelToken(), {b: self.poses[b] for b in bones},
-                           frames_total=len(frames))
+                           frames_total=len(frames), options=self.registration_options())
             self._worker_thread = threading.Thread(target=self._worker, args=(run, frames),
                                                    name="fluorokin-optimise", daemon=True)
             self.run = run
@@ -1059,6 +1063,12 @@ class FluorokinApp:
             self.g_run_info.content = f"starting {kind} ..."
             self._worker_thread.start()
         return run
+
+    def registration_options(self):
+        """The engine's settings for the next run (its defaults, with the chosen starts)."""
+        from recon.register import RegistrationOptions
+
+        return RegistrationOptions(starts=str(self.g_starts.value))
 
     def cancel_run(self) -> None:
         with self.lock:
@@ -1087,8 +1097,8 @@ class FluorokinApp:
                 views = [self.evidence(c, run.frame, run.bones)[0] for c in self.camera_names]
                 used = any(self.evidence(c, run.frame, run.bones)[1] for c in self.camera_names)
                 run.score_before = self.edge_score(run.frame, run.init_poses, run.bones)
-                result = register_frame(meshes, views, dict(run.init_poses), callback=self._progress_callback(run),
-                                        cancel=run.cancel)
+                result = register_frame(meshes, views, dict(run.init_poses), options=run.options,
+                                        callback=self._progress_callback(run), cancel=run.cancel)
                 run.result = result
                 run.score_after = self.edge_score(run.frame, result.poses, run.bones)
                 self._store_result(run.frame, result, used)
@@ -1148,12 +1158,13 @@ class FluorokinApp:
             run.result = result
             self.g_strip.content = self._strip_html(self._status())
 
-        track_sequence(meshes, views_for, frames, dict(run.init_poses), seed_for=seed_for, skip=skip,
+        track_sequence(meshes, views_for, frames, dict(run.init_poses), options=run.options, seed_for=seed_for, skip=skip,
                        on_frame=on_frame, callback=self._progress_callback(run), cancel=run.cancel)
 
     def _store_result(self, frame: int, result, used_contours: bool) -> None:
         flags = [f for f in result.flags if f not in _INFO_FLAGS]
         settings = {"engine": "recon.register.register_frame", "method": result.method,
+                    "starts": str(self.g_starts.value),
                     "iterations": int(result.iterations), "seconds": round(float(result.seconds), 3),
                     "evidence": "image edges + user contours" if used_contours else "image edges",
                     "engine_flags": list(result.flags)}

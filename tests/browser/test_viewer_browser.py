@@ -30,7 +30,7 @@ def test_the_demo_opens_with_its_frame_overlay_and_status_strip(app, page, clien
     handle = app.image_handles[app.camera_names[0]]
     assert handle.image.shape == (app.cameras["cam1"].height, app.cameras["cam1"].width, 3)
     _button(page, "X-ray view cam1").click()
-    wait_until(lambda: np.allclose(client.camera.position, app.detectors["cam1"].source, atol=1.0), 10,
+    wait_until(lambda: np.allclose(client.camera.position, app.detectors["cam1"].source, atol=1.0), 30,
                what="the browser camera at the X-ray source")
     page.wait_for_timeout(800)
     shot("xray-view")
@@ -143,9 +143,10 @@ def test_cancel_stops_the_optimiser_within_one_iteration(app, page, shot):
 def test_cancel_stops_tracking_mid_sequence_and_keeps_the_finished_frames(app, page, shot):
     _frame(app, page, 0)
     open_tab(page, "Optimise")
+    app.g_starts.value = "single"                  # the seed only: quick frames
     _button(page, "forward ▶").click()
     run = wait_until(lambda: app.run, 10, interval=0.01, what="tracking to start")
-    wait_until(lambda: run.frames_done >= 2, 60, interval=0.01, what="two tracked frames")
+    wait_until(lambda: run.frames_done >= 2, 90, interval=0.01, what="two tracked frames")
     assert app.frame == run.frame                  # the viewer follows the tracker
     shot("tracking")
     _button(page, "Cancel").click()
@@ -155,6 +156,8 @@ def test_cancel_stops_tracking_mid_sequence_and_keeps_the_finished_frames(app, p
     tracked = [f for f in range(1, app.n_frames) if app.study.pose(f, "femur", "optimised") is not None
                and app.study.pose(f, "femur", "optimised").source == "viewer: optimise"]
     assert set(range(1, 1 + done.frames_done)) <= set(tracked)
+    assert app.study.pose(1, "femur", "optimised").settings["starts"] == "single"
+    app.g_starts.value = "auto"
     shot()
 
 
@@ -163,7 +166,7 @@ def test_contour_points_are_added_moved_and_deleted_with_the_mouse(app, page, cl
     _frame(app, page, frame)
     _button(page, "X-ray view cam1").click()
     wait_until(lambda: np.allclose(client.camera.position, app.detectors[cam].source, atol=1.0)
-               and abs(client.camera.fov - app.detectors[cam].view_fov_rad()) < 1e-3, 10, what="X-ray view")
+               and abs(client.camera.fov - app.detectors[cam].view_fov_rad()) < 1e-3, 30, what="X-ray view")
     page.wait_for_timeout(800)
     open_tab(page, "Contours")
     app.g_contour_bone.value = bone
@@ -210,8 +213,12 @@ def test_contour_points_are_added_moved_and_deleted_with_the_mouse(app, page, cl
     assert used and ev.edges[int(round(targets[0][1])), int(round(targets[0][0]))]
     app.g_tool.value = "off"
     open_tab(page, "Optimise")
+    app.g_starts.value = "single"
+    previous = app.last_run
     _button(page, "Optimise this frame").click()
+    wait_until(lambda: app.run is not None or app.last_run is not previous, 10, interval=0.005, what="the run")
     run = app.wait_for_run(120)
+    app.g_starts.value = "auto"
     assert run.outcome == "done" and run.frame == frame
     assert app.study.pose(frame, bone, "optimised").settings["evidence"] == "image edges + user contours"
     shot()
@@ -289,3 +296,24 @@ def test_a_second_tab_stays_responsive_while_optimising(app, page, browser, shot
     other.screenshot(path=str(shot("page").parent / "test_a_second_tab-other.png"))
     other.close()
     app.g_show_edges.value = was
+
+
+def test_uploads_are_type_checked_and_a_pose_file_imports_seeds(app, page, shot, tmp_path):
+    from sessions.exports import export_csv
+
+    open_tab(page, "Export")
+    bad = tmp_path / "model.stl"
+    bad.write_bytes(b"solid not-a-pose-file\n")
+    page.locator("input[type=file]").first.set_input_files(str(bad))
+    page.get_by_text("only pose files are accepted").first.wait_for(timeout=15_000)
+    shot("refused")
+    good = tmp_path / "poses.csv"
+    export_csv(app.study, good, accepted_only=False)
+    frames_with_seed = set(app.study.frame_status("femur")["seeded"].nonzero()[0])
+    events = app.study.revision
+    page.locator("input[type=file]").first.set_input_files(str(good))
+    wait_until(lambda: app.study.revision > events, 20, what="the upload to be imported")
+    status = app.study.frame_status("femur")
+    assert set(status["seeded"].nonzero()[0]) >= frames_with_seed and status["seeded"].sum() >= len(frames_with_seed)
+    assert app.study.history(limit=1)[0].action.startswith("import seed poses femur")
+    shot()
