@@ -20,18 +20,24 @@ pass on a contrast-enhanced image for the beads lying in dark (low-contrast) reg
    ``max_fit_residual_px``, an arc covering less than ``min_arc_fraction`` of the
    ellipse, or a wrong polarity (beads are darker than their surroundings in fluoroscopy:
    ``polarity="dark"``), or too little contrast.
-4. **Centres.** ``refine="centroid"`` (the default) replaces the ellipse centre by the
-   darkness-weighted centroid inside the ellipse, the background being a plane fitted
-   to a ring around it (iterated twice); ``refine="ellipse"`` keeps the ellipse centre.
-   Measured on synthetic frames (``fluorokin bench markers``): both are unbiased for a
-   symmetric blob, the centroid is about twice as precise for 4-6 px beads.
+4. **Centres.** ``refine="gaussian"`` (the default) fits each accepted bead's window
+   (about 3 edge radii) with a plane minus a Gaussian blob by a batched, Huber-weighted
+   Levenberg-Marquardt (:func:`fit_gaussian_blobs`) -- which also measures its contrast and
+   checks its polarity; ``refine="ellipse"`` keeps the ellipse centre; ``refine="centroid"``
+   takes the darkness-weighted centroid inside the ellipse over a plane fitted to a ring
+   around it. Measured on synthetic frames with known bead centres (5 px beads, default
+   noise, area-sampled, see :mod:`recon.synth_markers`): median error 0.02-0.03 px
+   (Gaussian), 0.03-0.045 px (ellipse), 0.06-0.07 px (centroid, biased by the display's
+   edge-enhancement halo); beads on bone edges or saturated by dark bone: 0.3-0.9 px.
 5. **Merging.** Detections of the two passes closer than ``merge_distance_px`` are one
    bead (the plain pass wins).
 
 A bead crossed by a strong bone edge can join that edge's component; the component then
-fails the fit. A last pass looks for such beads: dark blobs of the expected size
-(difference of Gaussians) where no bead was accepted get a local Canny ring fitted
-alone (``blob_pass``).
+fails the fit. A last pass (``blob_pass``) looks for such beads: round dark blobs of the
+beads' size (difference of Gaussians whose Hessian is round: blobs, not bone ridges) away
+from the beads found, fitted by the same Gaussian model (with the beads' width fixed when
+the free width absorbs the edge) and accepted when their amplitude is at least 0.55 of
+the median bead's and the fit residual below 0.3 of the amplitude.
 
 Pixels: origin top-left, ``(col, row)`` = ``(x, y)``, pixel centres at integers.
 """
@@ -429,7 +435,7 @@ def _check_ellipse(e: Ellipse | None, pts: np.ndarray, s: BeadDetectionSettings,
     return res
 
 
-def _ring_and_inside(shape, centre, a, b, angle, inner_scale: float, ring: tuple[float, float]):
+def _ring_and_inside(shape, centre, a, b, angle, ring: tuple[float, float]):
     """Pixel indices (rows, cols, normalised radius) in a box around an ellipse, in elliptic radius."""
     h, w = shape
     cx, cy = centre
@@ -470,7 +476,7 @@ def _measure(img: np.ndarray, e: Ellipse, polarity: str, refine: str):
     a, b = max(e.a, 1.0), max(e.b, 1.0)
     contrast = None
     for it in range(3):
-        got = _ring_and_inside(img.shape, centre, a, b, e.angle_rad, 1.0, ring)
+        got = _ring_and_inside(img.shape, centre, a, b, e.angle_rad, ring)
         if got is None:
             return None, None
         yy, xx, rho = got
@@ -818,22 +824,6 @@ def _blob_pass(raw255, smoothed, accepted, s: "BeadDetectionSettings", rejected:
         e = Ellipse((float(c[0]), float(c[1])), float(sg), float(sg), 0.0, (0.0,) * 6)
         out.append([_Candidate(e, float("nan"), "blob"), c, float(a), float(sg), float(a)])
     return out
-
-
-def _robust_ellipse(pts: np.ndarray, min_points: int, rounds: int = 3):
-    """Ellipse fit that drops points far from the fit (residual > 2.5 x the median, at least 0.15 px)
-    and refits, up to ``rounds`` times; returns ``(ellipse or None, points kept)``."""
-    e = fit_ellipse(pts)
-    for _ in range(rounds):
-        if e is None:
-            return None, pts
-        r = ellipse_residuals(e, pts)
-        keep = r <= max(2.5 * float(np.median(r)), 0.15)
-        if keep.all() or keep.sum() < min_points:
-            break
-        pts = pts[keep]
-        e = fit_ellipse(pts)
-    return e, pts
 
 
 def _merge(accepted, distance: float):

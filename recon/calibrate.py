@@ -370,7 +370,7 @@ def match_object(points_mm, detections_px, initial: Camera, *, max_distance_px: 
     tree = cKDTree(d)
     cam = None
     radius = float(max_distance_px)
-    oi = di = np.zeros(0, int)
+    oi = di = prev = np.zeros(0, int)
     rms = float("nan")
     for k in range(int(rounds)):
         if cam is None:

@@ -20,11 +20,12 @@ earth's magnetic field); a plate of beads on a regular lattice in front of the d
 3. :func:`fit_warp` fits a smooth 2-D warp ``distorted -> ideal`` (and its inverse,
    ``ideal -> distorted``) to the pairs: ``"polynomial"`` (a bivariate polynomial of
    ``degree`` 5 by default in coordinates centred on the image and scaled by its half
-   diagonal; least squares, so it also averages detection noise), ``"lwm"`` (Goshtasby's
-   local weighted mean of local quadratic polynomials through the ``neighbours`` nearest
-   beads, XMALab's choice; it interpolates) or ``"tps"`` (a thin-plate spline, scipy's
-   :class:`~scipy.interpolate.RBFInterpolator`, with ``smoothing``). Outside the beads'
-   convex hull the LWM falls back to the polynomial.
+   diagonal; least squares, so it also averages detection noise); ``"lwm"`` and ``"tps"``
+   add to that polynomial an interpolation of its residuals -- Goshtasby's local weighted
+   mean of local quadratic polynomials through the ``neighbours`` nearest beads (XMALab's
+   choice) or a thin-plate spline (scipy's :class:`~scipy.interpolate.RBFInterpolator`,
+   with ``smoothing``) -- so that they follow local detail inside the beads' hull and the
+   polynomial outside it. Beads more than 3 robust SDs off the polynomial are rejected.
 4. :func:`fit_brown_conrady` fits the parametric model the rest of fluorokin applies
    (:class:`recon.camera.Distortion` on a :class:`recon.camera.Camera`: the renderer, the
    costs and the overlay project through it, so raw frames need no resampling) for a
@@ -666,21 +667,12 @@ class GridWarp:
         return undistort_image(image, self, interpolation=interpolation, border_value=border_value)
 
 
-def undistort_image(self, image, *, interpolation=cv2.INTER_LINEAR, border_value=0) -> np.ndarray:
-        """The frame resampled onto the ideal (pinhole) pixel grid, same size and dtype."""
-        return undistort_image(image, self, interpolation=interpolation, border_value=border_value)
-
-
 def undistort_image(image, warp, *, interpolation=cv2.INTER_LINEAR, border_value=0) -> np.ndarray:
     """Resample an observed frame onto the ideal pixel grid of ``warp`` (a :class:`GridWarp`
     or a :class:`recon.camera.Camera` with distortion)."""
     img = np.asarray(image)
-    if isinstance(warp, Camera):
-        size = warp.image_size
-        map_x, map_y = warp.undistortion_maps()
-    else:
-        size = warp.image_size
-        map_x, map_y = warp.undistortion_maps()
+    size = warp.image_size
+    map_x, map_y = warp.undistortion_maps()
     if img.shape[:2] != (size[1], size[0]):
         raise ValueError(f"the image is {img.shape[1]}x{img.shape[0]} but the distortion model is for "
                          f"{size[0]}x{size[1]} images")

@@ -49,7 +49,6 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from .beads import BeadDetectionError, TooFewBeadsError
-from .camera import Camera
 from .pose import Pose
 
 __all__ = [
@@ -477,7 +476,6 @@ def _report_covariance(params, cov_p, with_scale: bool):
     def angles(qq):
         return cardan_angles_deg(Rotation.from_quat(qq / np.linalg.norm(qq), scalar_first=True))
 
-    base = angles(q)
     jq = np.zeros((3, 4))
     h = 1e-7
     for i in range(4):
@@ -497,7 +495,6 @@ def _report_covariance(params, cov_p, with_scale: bool):
     std = {name: float(v) for name, v in zip(DOF_NAMES, sd[:6])}
     if with_scale:
         std["scale"] = float(sd[6])
-    del base
     return cov, std
 
 

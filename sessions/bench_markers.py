@@ -26,8 +26,9 @@ with image-intensifier pincushion ``k1 = 1`` -- the corners move by 5.5 px):
 5. **Model-based vs marker-based** (item 5; Zhang section 3.1.2, Tables 3, 5, 6): with the
    marker solution as ground truth, :func:`recon.register.register_frame` registers the
    bone models (given a 1 % scale error, as a segmentation would have, so that the scale
-   factor has something to find) from a start 2 mm / 2 deg off, rigid and with the scale
-   factor; per-DOF differences (mean, SD, RMS) and the 3-D bead reconstruction error.
+   factor has something to find) from a start 2 mm / 2 deg (1 SD per DOF) off, rigid (the
+   engine's default multi-start), then with the scale factor from the rigid result (one
+   start); per-DOF differences (mean, SD, RMS) and the 3-D bead reconstruction error.
 
 The report has the shape of :func:`sessions.bench.bench_render`'s (``machine``,
 ``library_versions``, ``runs``, ``results`` {name: median_ms, p90_ms, min_ms, target_ms,
@@ -355,28 +356,38 @@ def _model_based(frames, per_bone, bead_models, meshes, cams, scale_error, seed,
         models[n] = SurfaceMesh(c + float(scale_error) * (v - c), meshes[n].faces, name=f"{n} model")
     rng = np.random.default_rng(seed + 99)
     out = {}
+    rigid_poses: dict = {}
     for label, fit_scale in (("rigid", False), ("scale", True)):
         diffs = {n: [] for n in names}
         beads3d = {n: [] for n in names}
         scales = {n: [] for n in names}
         secs = []
+        per_epoch = []
         for e, (images, _dets, _poses) in enumerate(frames):
             ref = {n: per_bone[n]["fits"][e] for n in names}
             if any(r is None for r in ref.values()):
                 continue
             views = [frame_evidence(img, cam) for img, cam in zip(images, cams)]
-            init = {}
-            for n in names:  # a start 2 mm / 2 deg (1 sigma per DOF) off the marker solution
-                d = rng.normal(0, 2.0, 6)
-                p = ref[n].pose
-                r = Rotation.from_euler("xyz", d[3:], degrees=True).as_matrix() @ p.rotation
-                c = models[n].vertices.mean(axis=0)
-                t = p.apply(c[None])[0] + d[:3] - r @ c
-                init[n] = Pose.from_rt(r, t)
+            opts = {"contour": "all", **extra_options, "fit_scale": fit_scale}
+            if fit_scale:
+                # the scale fit starts from the rigid result (a two-stage fit: with its own multi-start
+                # the scale lets mirrored and tilted starts shrink onto the outline)
+                init = rigid_poses[e]
+                opts.setdefault("starts", "single")
+            else:
+                init = {}
+                for n in names:  # a start 2 mm / 2 deg (1 sigma per DOF) off the marker solution
+                    d = rng.normal(0, 2.0, 6)
+                    p = ref[n].pose
+                    r = Rotation.from_euler("xyz", d[3:], degrees=True).as_matrix() @ p.rotation
+                    c = models[n].vertices.mean(axis=0)
+                    t = p.apply(c[None])[0] + d[:3] - r @ c
+                    init[n] = Pose.from_rt(r, t)
             t0 = time.perf_counter()
-            res = register_frame({n: models[n] for n in names}, views, init,
-                                 options=RegistrationOptions(**{"contour": "all", **extra_options, "fit_scale": fit_scale}))
+            res = register_frame({n: models[n] for n in names}, views, init, options=RegistrationOptions(**opts))
             secs.append(time.perf_counter() - t0)
+            if not fit_scale:
+                rigid_poses[e] = dict(res.poses)
             for n in names:
                 s = 1.0 if res.scales is None else float(res.scales[n])
                 cm = np.asarray(res.centres_mm.get(n, models[n].vertices.mean(axis=0)), float)
@@ -392,7 +403,12 @@ def _model_based(frames, per_bone, bead_models, meshes, cams, scale_error, seed,
                 diffs[n].append(np.concatenate([dt, dr]))
                 scales[n].append(s)
                 beads3d[n].append(placed - marker_beads)
-            say(f"  model-based {label}: epoch {e} in {secs[-1]:.1f} s")
+            per_epoch.append({"epoch": e, "flags": list(res.flags), "converged": bool(res.converged),
+                              "cost": float(res.cost),
+                              **{n: {"dofs": [float(v) for v in diffs[n][-1]], "scale": scales[n][-1]} for n in names}})
+            say(f"  model-based {label}: epoch {e} in {secs[-1]:.1f} s" + (f" flags {res.flags}" if res.flags else "")
+                + "".join(f"; {n}: |dt| {np.linalg.norm(diffs[n][-1][:3]):.2f} mm, |dr| "
+                          f"{np.linalg.norm(diffs[n][-1][3:]):.2f} deg, scale {scales[n][-1]:.4f}" for n in names))
         tab = {}
         for n in names:
             d3 = np.concatenate(beads3d[n]) if beads3d[n] else np.zeros((0, 3))
@@ -404,7 +420,7 @@ def _model_based(frames, per_bone, bead_models, meshes, cams, scale_error, seed,
                                           "z": float(np.sqrt(np.mean(d3[:, 2] ** 2))) if len(d3) else None,
                                           "distance": float(np.sqrt(np.mean(np.sum(d3 ** 2, axis=1)))) if len(d3) else None}}
         out[label] = {"bones": tab, "seconds_per_frame": float(np.median(secs)) if secs else None,
-                      "epochs": len(secs)}
+                      "epochs": len(secs), "per_epoch": per_epoch}
     out["model_scale_error"] = float(scale_error)
     out["options"] = {"contour": "all", **extra_options}
     return out
@@ -483,6 +499,11 @@ def format_table(report: dict) -> str:
                     sc = _f(r["scale_mean"], "{:.4f}") if stat == "mean" and label == "scale" else ""
                     lines.append(f"{b:<8}{label:<7}{stat:<6}" + "".join(f"{r['dofs'][stat][d]:>11.3f}" for d in _DOFS)
                                  + f"{sc:>9}")
+        for label in ("rigid", "scale"):
+            flagged = [(pe["epoch"], pe["flags"]) for pe in mv[label].get("per_epoch", []) if pe["flags"]]
+            if flagged:
+                lines.append(f"  {label}: {len(flagged)} of {mv[label]['epochs']} epochs flagged by the registration: "
+                             + "; ".join(f"epoch {e}: {', '.join(f)}" for e, f in flagged))
         lines += ["", "Table 6 - 3-D bead reconstruction accuracy, model-based vs marker-based (RMS mm)"]
         lines.append(f"{'bone':<8}{'fit':<7}{'x':>9}{'y':>9}{'z':>9}{'distance':>10}{'s/frame':>9}")
         for label in ("rigid", "scale"):

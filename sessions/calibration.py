@@ -285,6 +285,11 @@ def write_calibration(path, camera: Camera, fmt: str = "mayacam") -> Path:
     raise ValueError(f"unknown calibration format {fmt!r} (expected 'mayacam' or 'jt_intcalib')")
 
 
+def _sibling_distortion(path) -> dict:
+    d = distortion_path_for(path)
+    return {"distortion_file": d.name} if d.is_file() else {}
+
+
 def calibration_info(path) -> dict:
     """What a calibration file holds, for ``fluorokin info``."""
     fmt = detect_calibration_format(path)
@@ -309,6 +314,7 @@ def calibration_info(path) -> dict:
             "principal_point_mm": [jt.principal_point_x_mm, jt.principal_point_y_mm],
             "pixel_pitch_mm": jt.pixel_pitch_mm,
             "focal_length_px": jt.principal_distance_mm / jt.pixel_pitch_mm,
+            **_sibling_distortion(path),
         }
     cam = read_mayacam(path)
     return {
@@ -319,6 +325,7 @@ def calibration_info(path) -> dict:
         "skew": cam.skew,
         "source_position_mm": cam.source_position_mm.tolist(),
         "viewing_direction": cam.viewing_direction.tolist(),
+        **_sibling_distortion(path),
     }
 
 
