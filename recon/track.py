@@ -2,8 +2,10 @@
 
 :func:`track_sequence` walks ``frames`` in the order given (forward or backward from a
 start frame). The first frame starts from ``init``; every later frame starts from the
-previous frame's result (its pose is the best predictor at fluoroscopy frame rates; a
-constant-velocity prediction overshoots at turning points of the motion). Each frame
+previous frame's result (``predict="previous"``: the safe predictor at fluoroscopy frame
+rates), or that result moved once more by the last frame-to-frame motion
+(``predict="velocity"``: follows fast smooth motion such as a sparsely sampled deep knee
+bend, overshoots by one step at turning points). Each frame
 is registered by ``register`` -- by default :func:`recon.register.register_frame` -- so
 tracking reports progress and honours cancellation exactly like one frame does
 (:mod:`recon.progress`): the callback sees every iteration of every frame, with the
@@ -24,6 +26,8 @@ from __future__ import annotations
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import replace
 
+import numpy as np
+
 from .pose import Pose
 from .progress import Cancelled, CancelToken, Progress, ProgressCallback, check_cancelled
 
@@ -43,6 +47,7 @@ def track_sequence(
     on_frame: Callable[[int, object], None] | None = None,
     callback: ProgressCallback | None = None,
     cancel: CancelToken | None = None,
+    predict: str = "previous",
 ) -> dict:
     """Register ``frames`` one after another; returns ``{frame: RegistrationResult}``.
 
@@ -51,15 +56,24 @@ def track_sequence(
     """
     if register is None:
         from .register import register_frame as register
+    if predict not in ("previous", "velocity"):
+        raise ValueError(f"predict must be 'previous' or 'velocity', got {predict!r}")
     frames = [int(f) for f in frames]
     results: dict = {}
     current = {name: (p if isinstance(p, Pose) else Pose(p)) for name, p in init.items()}
+    before: dict | None = None   # the pose one frame before `current` (for the velocity prediction)
     iteration_base = 0
     for k, frame in enumerate(frames):
         check_cancelled(cancel, dict(results))
         seeded = seed_for(frame) if seed_for is not None else None
         if seeded:
             current = {**current, **{n: p for n, p in seeded.items() if n in current}}
+            before = None
+        start = dict(current)
+        if predict == "velocity" and before is not None:
+            # constant velocity: apply the last frame-to-frame motion once more (world frame)
+            start = {n: Pose(current[n].matrix @ np.linalg.inv(before[n].matrix) @ current[n].matrix)
+                     if n in before else current[n] for n in current}
         if skip is not None and skip(frame):
             continue
         label = f"frame {frame} ({k + 1}/{len(frames)})"
@@ -70,11 +84,12 @@ def track_sequence(
                                  stage=f"{_label} {progress.stage}".strip()))
 
         try:
-            result = register(meshes, views_for(frame), dict(current), options=options, callback=relay, cancel=cancel)
+            result = register(meshes, views_for(frame), start, options=options, callback=relay, cancel=cancel)
         except Cancelled:
             raise Cancelled("tracking cancelled", dict(results)) from None
         iteration_base += int(getattr(result, "iterations", 0))
         results[frame] = result
+        before = current
         current = {n: result.poses[n] for n in current if n in result.poses}
         if on_frame is not None:
             on_frame(frame, result)

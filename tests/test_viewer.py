@@ -279,3 +279,35 @@ def test_viewer_benchmark_reports_its_measurements_without_a_browser():
         assert r[name]["median_ms"] > 0 and r[name]["target_ms"] > 0, format_table(report)
     # the stream is throttled to 30 Hz: never faster, whatever the machine's load
     assert 0 < report["stream_hz_median"] <= 31.0, format_table(report)
+
+
+def test_track_sequence_velocity_prediction_repeats_the_last_motion():
+    from recon.track import track_sequence
+
+    log = []
+    track_sequence({"femur": None}, lambda f: f, [3, 4, 5], {"femur": Pose.identity()},
+                   register=_fake_register(log=log), predict="velocity")
+    assert [s["femur"][0] for _, s in log] == [0.0, 2.0, 5.0]
+    with pytest.raises(ValueError):
+        track_sequence({"femur": None}, lambda f: f, [3], {"femur": Pose.identity()},
+                       register=_fake_register(), predict="spline")
+
+
+@pytest.mark.network
+def test_navigation_jumps_to_unaccepted_and_flagged_frames(app):
+    app.show_frame(0)
+    for f in range(app.n_frames):
+        for b in app.bones:
+            if app.study.pose(f, b) is not None and f != 2:
+                app.study.accept(f, b)
+    app._navigate("unaccepted")
+    unaccepted = [f for f in range(1, app.n_frames)
+                  if any(f not in app.study.accepted_frames(b) for b in app.bones)]
+    assert app.frame == unaccepted[0] and 2 in unaccepted   # frames without a pose count as unaccepted
+    app.show_frame(2)
+    app._navigate("next ▶")
+    assert app.frame == 3
+    app._navigate("◀ prev")
+    assert app.frame == 2
+    strip = app._strip_html(app._status())
+    assert strip.count('title="frame') == app.n_frames * len(app.bones) and "#2e7d32" in strip

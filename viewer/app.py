@@ -465,6 +465,9 @@ class FluorokinApp:
         self.g_starts = gui.add_dropdown("Starts", ("auto", "single", "mirror"), initial_value="auto",
                                          hint="auto: the seed plus out-of-plane tilts and the mirror pose (robust); "
                                               "single: the seed only (fast, for tracking smooth motion)")
+        self.g_predict = gui.add_dropdown("Track seed", ("previous", "velocity"), initial_value="previous",
+                                          hint="each tracked frame starts from the previous frame's result, or from "
+                                               "it moved once more by the last frame-to-frame motion")
         self.g_optimise = gui.add_button("Optimise this frame", color="green")
         self.g_track = gui.add_button_group("Track", ("◀ backward", "forward ▶"))
         self.g_cancel = gui.add_button("Cancel", color="red", disabled=True)
@@ -1159,7 +1162,8 @@ class FluorokinApp:
             self.g_strip.content = self._strip_html(self._status())
 
         track_sequence(meshes, views_for, frames, dict(run.init_poses), options=run.options, seed_for=seed_for, skip=skip,
-                       on_frame=on_frame, callback=self._progress_callback(run), cancel=run.cancel)
+                       on_frame=on_frame, callback=self._progress_callback(run), cancel=run.cancel,
+                       predict=str(self.g_predict.value))
 
     def _store_result(self, frame: int, result, used_contours: bool) -> None:
         flags = [f for f in result.flags if f not in _INFO_FLAGS]
@@ -1336,8 +1340,11 @@ class FluorokinApp:
                 continue
             fig.add_trace(go.Scatter(x=[r.frame for r in recs], y=[r.cost for r in recs], mode="lines+markers",
                                      name=f"{bone} cost"))
-            unc = [max((r.uncertainty or {}).get("std_jts", {}).get(k, np.nan) or np.nan for k in ("x_mm", "y_mm"))
-                   if (r.uncertainty or {}).get("std_jts") else np.nan for r in recs]
+            unc = []
+            for r in recs:
+                std = (r.uncertainty or {}).get("std_jts") or {}
+                vals = [float(std[k]) for k in ("x_mm", "y_mm") if std.get(k) is not None]
+                unc.append(float(np.nanmax(vals)) if vals and np.isfinite(vals).any() else np.nan)
             fig.add_trace(go.Scatter(x=[r.frame for r in recs], y=unc, mode="lines", yaxis="y2",
                                      line=dict(dash="dot"), name=f"{bone} in-plane σ (mm)"))
         fig.update_layout(title="cost and uncertainty per frame", yaxis_title="cost",

@@ -125,12 +125,22 @@ def test_optimise_streams_poses_and_ends_with_a_better_fit(app, page, shot):
 def test_cancel_stops_the_optimiser_within_one_iteration(app, page, shot):
     _frame(app, page, 7)
     open_tab(page, "Optimise")
-    before = {b: app.study.pose(7, b, "optimised") for b in app.bones}
-    _button(page, "Optimise this frame").click()
-    run = wait_until(lambda: app.run, 10, interval=0.005, what="the run to start")
-    wait_until(lambda: run.reports >= 1, 20, interval=0.005, what="the first iteration")
-    _button(page, "Cancel").click()
-    done = app.wait_for_run(30)
+    app.g_starts.value = "mirror"                  # more starts: a run long enough to cancel from the browser
+    try:
+        for attempt in range(3):                   # a run can finish before the click arrives: try again
+            before = {b: app.study.pose(7, b, "optimised") for b in app.bones}
+            previous = app.last_run
+            _button(page, "Optimise this frame").click()
+            wait_until(lambda: app.run is not None or app.last_run is not previous, 10, interval=0.005,
+                       what="the run to start")
+            run = app.run or app.last_run
+            wait_until(lambda: run.reports >= 1 or run.finished_at, 20, interval=0.005, what="the first iteration")
+            _button(page, "Cancel").click(timeout=5_000) if app.run is run else None
+            done = app.wait_for_run(60)
+            if done.outcome == "cancelled":
+                break
+    finally:
+        app.g_starts.value = "auto"
     assert done.outcome == "cancelled"
     stop_ms = 1e3 * (done.finished_at - done.cancel_requested_at)
     assert stop_ms < 250.0, stop_ms                # one iteration is ~10-30 ms
@@ -149,6 +159,7 @@ def test_cancel_stops_tracking_mid_sequence_and_keeps_the_finished_frames(app, p
     wait_until(lambda: run.frames_done >= 2, 90, interval=0.01, what="two tracked frames")
     assert app.frame == run.frame                  # the viewer follows the tracker
     shot("tracking")
+    assert app.g_cancel.disabled is False
     _button(page, "Cancel").click()
     done = app.wait_for_run(30)
     assert done.outcome == "cancelled" and done.frames_done < done.frames_total
