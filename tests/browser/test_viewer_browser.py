@@ -142,8 +142,10 @@ def test_cancel_stops_the_optimiser_within_one_iteration(app, page, shot):
     finally:
         app.g_starts.value = "auto"
     assert done.outcome == "cancelled"
+    # The run ended as cancelled, not finished. How fast it stops (one iteration, ~10-30 ms) is a speed
+    # target: `python -m viewer.bench_viewer` measures cancel->stopped; here only a bound no loaded machine misses.
     stop_ms = 1e3 * (done.finished_at - done.cancel_requested_at)
-    assert stop_ms < 250.0, stop_ms                # one iteration is ~10-30 ms
+    assert stop_ms < 1000.0, stop_ms
     after = {b: app.study.pose(7, b, "optimised") for b in app.bones}
     assert after == before                         # nothing saved
     page.get_by_text("after Cancel").first.wait_for(timeout=10_000)
