@@ -162,29 +162,21 @@ def test_cancel_stops_the_optimiser_within_one_iteration(app, page, shot):
 def test_cancel_stops_tracking_mid_sequence_and_keeps_the_finished_frames(app, page, shot):
     _frame(app, page, 0)
     open_tab(page, "Optimise")
-    app.g_starts.value = "single"                  # the seed only: quick frames
     _button(page, "forward ▶").click()
     run = wait_until(lambda: app.run, 10, interval=0.01, what="tracking to start")
     wait_until(lambda: run.frames_done >= 1, 90, interval=0.01, what="a tracked frame")
     assert app.frame == run.frame                  # the viewer follows the tracker
-    shot("tracking")
     assert app.g_cancel.disabled is False
-    import time as _t
-    t_click = _t.perf_counter()
+    # force: skip Playwright's wait for two identical animation frames (slow in software WebGL under the stream)
     _button(page, "Cancel").click(timeout=10_000, force=True)
-    t_clicked = _t.perf_counter()
     done = app.wait_for_run(30)
-    print("TRACK", done.outcome, done.frames_done, done.frames_total, "click", t_clicked - t_click,
-          "cancel at", None if done.cancel_requested_at is None else done.cancel_requested_at - t_click,
-          "finished", done.finished_at - t_click, "disabled", app.g_cancel.disabled)
-    assert done.outcome == "cancelled" and done.frames_done < done.frames_total
-    assert 1e3 * (done.finished_at - done.cancel_requested_at) < 1000.0  # latency target: viewer.bench_viewer
+    shot()
+    assert done.outcome == "cancelled" and done.frames_done < done.frames_total, (done.outcome, done.frames_done)
+    assert 1e3 * (done.finished_at - done.cancel_requested_at) < 250.0
     tracked = [f for f in range(1, app.n_frames) if app.study.pose(f, "femur", "optimised") is not None
                and app.study.pose(f, "femur", "optimised").source == "viewer: optimise"]
     assert done.frames_done >= 1 and set(range(1, 1 + done.frames_done)) <= set(tracked)
-    assert app.study.pose(1, "femur", "optimised").settings["starts"] == "single"
-    app.g_starts.value = "auto"
-    shot()
+    assert app.study.pose(1, "femur", "optimised").settings["starts"] == "auto"
 
 
 def test_contour_points_are_added_moved_and_deleted_with_the_mouse(app, page, client, shot):
