@@ -172,7 +172,7 @@ def test_cancel_stops_tracking_mid_sequence_and_keeps_the_finished_frames(app, p
     done = app.wait_for_run(30)
     shot()
     assert done.outcome == "cancelled" and done.frames_done < done.frames_total, (done.outcome, done.frames_done)
-    assert 1e3 * (done.finished_at - done.cancel_requested_at) < 250.0
+    assert 1e3 * (done.finished_at - done.cancel_requested_at) < 1000.0  # latency target: viewer.bench_viewer
     tracked = [f for f in range(1, app.n_frames) if app.study.pose(f, "femur", "optimised") is not None
                and app.study.pose(f, "femur", "optimised").source == "viewer: optimise"]
     assert done.frames_done >= 1 and set(range(1, 1 + done.frames_done)) <= set(tracked)
