@@ -39,6 +39,7 @@ from scipy.optimize import least_squares
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from .distortion import _normaliser  # Hartley normalisation, shared with the homography fit
 from .beads import BeadDetectionError, TooFewBeadsError
 from .camera import Camera, rebase_to_first_camera
 
@@ -68,14 +69,6 @@ def _normalise_3d(points) -> np.ndarray:
     return t
 
 
-def _normalise_2d(points) -> np.ndarray:
-    p = np.asarray(points, float)
-    c = p.mean(axis=0)
-    d = np.sqrt(np.mean(np.sum((p - c) ** 2, axis=1)))
-    s = math.sqrt(2.0) / d if d > 0 else 1.0
-    return np.array([[s, 0, -s * c[0]], [0, s, -s * c[1]], [0, 0, 1.0]])
-
-
 def check_non_coplanar(points_mm, *, what: str = "calibration object", tol: float = 1e-3) -> None:
     """Raise :class:`DegenerateGeometryError` if the 3-D points are collinear or coplanar
     (relative to their spread)."""
@@ -101,7 +94,7 @@ def dlt(points_mm, points_px) -> np.ndarray:
     if len(X) < 6:
         raise TooFewBeadsError(f"the DLT needs at least 6 bead correspondences, got {len(X)}")
     check_non_coplanar(X)
-    T, U = _normalise_3d(X), _normalise_2d(x)
+    T, U = _normalise_3d(X), _normaliser(x)
     Xn = (np.c_[X, np.ones(len(X))] @ T.T)
     xn = (np.c_[x, np.ones(len(x))] @ U.T)[:, :2]
     n = len(X)
