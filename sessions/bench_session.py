@@ -83,8 +83,8 @@ def build_bench_study(folder: Path, n_frames: int = 600, width: int = 640, heigh
         study.save_poses(bone, seeds, "seed", source="bench")
         with study.transaction(f"optimise {bone}") as tx:
             for i, p in seeds.items():
-                study._write_pose(tx, i, bone, "optimised", np.ascontiguousarray(p.matrix, "<f8").tobytes(),
-                                  cost=float(rng.random()), uncertainty={"x_mm": 0.1}, settings={"method": "bench"})
+                study.write_pose(tx, i, bone, p, "optimised", cost=float(rng.random()), uncertainty={"x_mm": 0.1},
+                                 settings={"method": "bench"})
         study.accept(range(n_frames), bone)
     return study
 

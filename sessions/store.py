@@ -871,6 +871,19 @@ class Study:
                              flag_reason, expected_revision)
         return tx.event_id
 
+    def write_pose(self, tx: _Tx, frame: int, bone: str, pose, kind: str = "seed", *, cost: float | None = None,
+                   uncertainty: dict | None = None, settings: dict | None = None, source: str | None = None,
+                   flagged: bool = False, flag_reason: str | None = None) -> None:
+        """Store a pose inside an open :meth:`transaction` (several writes in one undoable event).
+
+        Same fields as :meth:`save_pose`; use it where one user action changes several records
+        (a manual seed that drops the optimised pose, a tracked run's frames).
+        """
+        if kind not in POSE_KINDS:
+            raise StudyError(f"pose kind must be one of {', '.join(POSE_KINDS)}, got {kind!r}")
+        self._write_pose(tx, int(frame), bone, kind, _matrix_blob(pose), cost, uncertainty, settings, source,
+                         flagged, flag_reason)
+
     def _write_pose(self, tx: _Tx, frame: int, bone: str, kind: str, blob: bytes, cost=None, uncertainty=None,
                     settings=None, source=None, flagged=False, flag_reason=None, expected_revision=None) -> None:
         self._check_frame_bone(frame, bone)

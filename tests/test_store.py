@@ -140,15 +140,20 @@ def test_event_log_is_append_only(study):
 def test_grouped_transaction_is_one_undo_step(study):
     with study.transaction("track sequence") as tx:
         for f in range(6):
-            study._write_pose(tx, f, "femur", "optimised", store._matrix_blob(Pose.identity()), cost=float(f))
+            study.write_pose(tx, f, "femur", Pose.from_jt_euler312(f, 0, 0, 0, 0, 0), "optimised", cost=float(f))
     assert study.frame_status("femur")["optimised"].all()
+    assert study.pose(3, "femur", "optimised").cost == 3.0
+    assert np.allclose(study.pose(3, "femur", "optimised").pose.translation_mm, [3, 0, 0])
     study.undo()
     assert not study.frame_status("femur")["optimised"].any()
     with pytest.raises(RuntimeError):
         with study.transaction("fails halfway") as tx:
-            study._write_pose(tx, 0, "femur", "seed", store._matrix_blob(Pose.identity()))
+            study.write_pose(tx, 0, "femur", Pose.identity(), "seed")
             raise RuntimeError("boom")
     assert study.pose(0, "femur") is None  # rolled back
+    with pytest.raises(StudyError, match="pose kind"):
+        with study.transaction("bad kind") as tx:
+            study.write_pose(tx, 0, "femur", Pose.identity(), "guess")
 
 
 def test_two_connections_never_lose_an_update(study):

@@ -771,8 +771,7 @@ class FluorokinApp:
         with self.db:
             st = self.study
             with st.transaction(f"manual pose {bone}", self.user) as tx:
-                st._write_pose(tx, int(frame), bone, "seed", np.ascontiguousarray(pose.matrix, "<f8").tobytes(),
-                               source="viewer: manual")
+                st.write_pose(tx, frame, bone, pose, "seed", source="viewer: manual")
                 if tx.read("poses", (int(frame), bone, "optimised")) is not None:
                     tx.write("poses", (int(frame), bone, "optimised"), None)
                     tx.note(f"frame {frame} {bone} optimised pose replaced by the manual seed")
@@ -1178,9 +1177,9 @@ class FluorokinApp:
                     unc = {"std_jts": result.std_jts.get(bone), "std_local": result.std_local.get(bone),
                            "inlier_fraction": {k: v for k, v in result.inlier_fraction.items()
                                                if k.startswith(bone + "/")}}
-                    self.study._write_pose(tx, int(frame), bone, "optimised",
-                                           np.ascontiguousarray(pose.matrix, "<f8").tobytes(), float(result.cost),
-                                           unc, settings, "viewer: optimise", bool(flags), ", ".join(flags) or None)
+                    self.study.write_pose(tx, frame, bone, pose, "optimised", cost=float(result.cost),
+                                          uncertainty=unc, settings=settings, source="viewer: optimise",
+                                          flagged=bool(flags), flag_reason=", ".join(flags) or None)
 
     def _finish_run(self, run: RunState) -> None:
         with self.lock:
