@@ -3,6 +3,7 @@ server-side actions (the browser tests in tests/browser drive the same methods t
 
 from __future__ import annotations
 
+import json
 import socket
 
 import numpy as np
@@ -269,11 +270,15 @@ def test_view_on_another_host_warns(tmp_path, app):
 
 
 @pytest.mark.network
-def test_viewer_benchmark_reports_its_measurements_without_a_browser():
-    """The benchmark runs and reports; its speed targets are judged by `python -m viewer.bench_viewer`, not here."""
-    from viewer.bench_viewer import bench_viewer, format_table
+def test_viewer_benchmark_reports_its_measurements_without_a_browser(tmp_path, capsys):
+    """`fluorokin bench viewer` runs and reports; its speed targets are judged by the benchmark, not here."""
+    from viewer.bench_viewer import format_table
+    from viewer.cli import main
 
-    report = bench_viewer(runs=1, client="none")
+    out = tmp_path / "bench-viewer.json"
+    assert main(["bench", "viewer", "--runs", "1", "--client", "none", "--out", str(out)]) == 0
+    assert "gizmo->overlay" in capsys.readouterr().out
+    report = json.loads(out.read_text())
     r = report["results"]
     for name in ("gizmo->overlay", "cancel->stopped"):
         assert r[name]["median_ms"] > 0 and r[name]["target_ms"] > 0, format_table(report)

@@ -1,6 +1,6 @@
 """Viewer benchmark: gizmo-to-overlay latency, optimiser streaming rate and cancel latency, server side.
 
-``python -m viewer.bench_viewer [--runs N] [--client chromium|none] [--out FILE]`` builds the demo
+``fluorokin bench viewer [--runs N] [--client auto|chromium|none] [--out FILE]`` builds the demo
 study (mean-shape models, 6 frames) in a temporary folder, serves it with :class:`FluorokinApp`
 on a free port and, with ``--client chromium`` (the default when ``/usr/bin/chromium`` and
 Playwright are there), connects a headless Chromium tab so that every update is really
@@ -21,16 +21,14 @@ shape (``results`` of median / p90 / min / target).
 
 from __future__ import annotations
 
-import argparse
 import socket
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["bench_viewer", "format_table", "main"]
+__all__ = ["bench_viewer", "format_table"]
 
 CHROMIUM = Path("/usr/bin/chromium")
 _ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -157,22 +155,3 @@ def format_table(report: dict) -> str:
         f"{report['engine_iterations_per_s']:.0f} engine iterations/s, pushes per run {report['pushes_per_run']}",
     ]
     return results_table(report, header)
-
-
-def main(argv=None) -> int:
-    from sessions.bench import write_report
-
-    p = argparse.ArgumentParser(prog="python -m viewer.bench_viewer", description=__doc__.split("\n\n")[0])
-    p.add_argument("--runs", type=int, default=5)
-    p.add_argument("--client", choices=["auto", "chromium", "none"], default="auto")
-    p.add_argument("--out", default="bench-viewer.json")
-    args = p.parse_args(argv)
-    report = bench_viewer(runs=args.runs, client=args.client)
-    print(format_table(report))
-    write_report(report, Path(args.out))
-    print(f"wrote {args.out}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -133,6 +133,11 @@ def _int_arg(name: str, text: str) -> int:
 def cmd_bench(args) -> int:
     from sessions import bench
 
+    if args.runs is None:
+        args.runs = 5 if args.what == "viewer" else 20
+    if args.runs < 1:
+        raise CommandError(f"--runs must be at least 1, got {args.runs}")
+
     if args.what == "render":
         report, table = bench.bench_render(runs=args.runs), bench.format_table
     elif args.what == "markers":  # calibration and marker-based registration (issue 7)
@@ -143,6 +148,10 @@ def cmd_bench(args) -> int:
         from sessions import bench_shape
 
         report, table = bench_shape.bench_shape_models(runs=args.runs), bench_shape.format_table
+    elif args.what == "viewer":  # gizmo -> overlay latency, streaming rate, cancel latency (issue 6)
+        from viewer import bench_viewer
+
+        report, table = bench_viewer.bench_viewer(runs=args.runs, client=args.client), bench_viewer.format_table
     else:  # "session": argparse restricts the choices
         from sessions import bench_session
 
@@ -242,8 +251,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_overlay)
 
     p = sub.add_parser("bench", help="benchmarks: a readable table and a JSON report")
-    p.add_argument("what", choices=["render", "session", "shape", "markers"])
-    p.add_argument("--runs", type=int, default=20)
+    p.add_argument("what", choices=["render", "session", "shape", "markers", "viewer"])
+    p.add_argument("--runs", type=int, default=None, help="repetitions (default: 20; viewer: 5)")
+    p.add_argument("--client", choices=["auto", "chromium", "none"], default="auto",
+                   help="viewer: a headless Chromium tab receives the updates (auto: when installed)")
     p.add_argument("--out", help="JSON report path (default: bench-WHAT.json)")
     p.set_defaults(func=cmd_bench)
     from sessions.session_cli import add_session_parser

@@ -150,7 +150,7 @@ def test_cancel_stops_the_optimiser_within_one_iteration(app, page, shot):
         app.g_starts.value = "auto"
     assert done.outcome == "cancelled"
     # The run ended as cancelled, not finished. How fast it stops (one iteration, ~10-30 ms) is a speed
-    # target: `python -m viewer.bench_viewer` measures cancel->stopped; here only a bound no loaded machine misses.
+    # target: `fluorokin bench viewer` measures cancel->stopped; here only a bound no loaded machine misses.
     stop_ms = 1e3 * (done.finished_at - done.cancel_requested_at)
     assert stop_ms < 1000.0, stop_ms
     after = {b: app.study.pose(7, b, "optimised") for b in app.bones}
@@ -172,7 +172,7 @@ def test_cancel_stops_tracking_mid_sequence_and_keeps_the_finished_frames(app, p
     done = app.wait_for_run(30)
     shot()
     assert done.outcome == "cancelled" and done.frames_done < done.frames_total, (done.outcome, done.frames_done)
-    assert 1e3 * (done.finished_at - done.cancel_requested_at) < 1000.0  # latency target: viewer.bench_viewer
+    assert 1e3 * (done.finished_at - done.cancel_requested_at) < 1000.0  # latency target: fluorokin bench viewer
     tracked = [f for f in range(1, app.n_frames) if app.study.pose(f, "femur", "optimised") is not None
                and app.study.pose(f, "femur", "optimised").source == "viewer: optimise"]
     assert done.frames_done >= 1 and set(range(1, 1 + done.frames_done)) <= set(tracked)
