@@ -214,7 +214,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="run the built-in demo study (synthesised from the bone population)")
     p.add_argument("--out", default="fluorokin-demo", help="folder for the demo study (default: %(default)s)")
-    p.add_argument("--frames", type=int, default=12, help="frames in the demo sequence (default: %(default)s)")
+    from viewer.demo_study import DEMO_FRAMES
+    p.add_argument("--frames", type=int, default=DEMO_FRAMES, help="frames in the demo sequence (default: %(default)s)")
     from viewer.view_cmd import add_demo_arguments
     add_demo_arguments(p)
     p.set_defaults(func=cmd_demo)

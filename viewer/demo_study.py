@@ -21,7 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["build_demo_study", "DEMO_SEED_FRAMES", "seed_offset"]
+__all__ = ["build_demo_study", "DEMO_FRAMES", "DEMO_SEED_FRAMES", "seed_offset"]
+
+#: Frames in the demo sequence: 0-120 deg of flexion in 3 deg steps, fine enough that each
+#: frame's pose is a good start for the next (tracking from the seeds works; 12 frames, 11 deg
+#: apart, were too coarse).
+DEMO_FRAMES = 41
 
 #: Which frames get seeds, as fractions of the sequence (first, middle, last).
 DEMO_SEED_FRAMES = (0.0, 0.5, 1.0)
@@ -41,7 +46,7 @@ def seed_frames(n_frames: int) -> list[int]:
     return sorted({int(round(f * (n_frames - 1))) for f in DEMO_SEED_FRAMES})
 
 
-def build_demo_study(out_dir, frames: int = 12, *, fresh: bool = False, echo=print) -> Path:
+def build_demo_study(out_dir, frames: int = DEMO_FRAMES, *, fresh: bool = False, echo=print) -> Path:
     """Build (or reuse) the demo study under ``out_dir``; returns the study folder ``out_dir/viewer-study``.
 
     ``out_dir/study`` is the synthetic folder (frames, calibration, true meshes, truth.json).
