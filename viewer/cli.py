@@ -152,6 +152,13 @@ def cmd_bench(args) -> int:
         from viewer import bench_viewer
 
         report, table = bench_viewer.bench_viewer(runs=args.runs, client=args.client), bench_viewer.format_table
+    elif args.what == "pose":  # registration accuracy, edge bias and tracking speed (issue 3 items 6-7)
+        from sessions import bench_pose
+
+        report = bench_pose.bench_pose(images=args.images, sets=args.sets, methods=args.methods, views=args.views,
+                                       runs=args.runs, track_frames=args.track_frames, slow_images=args.slow_images,
+                                       echo=lambda text: print(text, file=sys.stderr, flush=True))
+        table = bench_pose.format_table
     else:  # "session": argparse restricts the choices
         from sessions import bench_session
 
@@ -160,6 +167,11 @@ def cmd_bench(args) -> int:
     out = Path(args.out or f"bench-{args.what}.json")
     bench.write_report(report, out)
     print(f"wrote {out}")
+    if args.what == "pose":  # the markdown table next to the JSON
+        from sessions.atomic import atomic_write_text
+
+        atomic_write_text(out.with_suffix(".md"), table(report) + "\n")
+        print(f"wrote {out.with_suffix('.md')}")
     return 0
 
 
@@ -252,10 +264,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_overlay)
 
     p = sub.add_parser("bench", help="benchmarks: a readable table and a JSON report")
-    p.add_argument("what", choices=["render", "session", "shape", "markers", "viewer"])
+    p.add_argument("what", choices=["render", "session", "shape", "markers", "viewer", "pose"])
     p.add_argument("--runs", type=int, default=None, help="repetitions (default: 20; viewer: 5)")
     p.add_argument("--client", choices=["auto", "chromium", "none"], default="auto",
                    help="viewer: a headless Chromium tab receives the updates (auto: when installed)")
+    p.add_argument("--images", type=int, default=30, help="pose: images per set (default 30)")
+    p.add_argument("--sets", help="pose: image sets, e.g. 1,2,3 (default all)")
+    p.add_argument("--methods", help="pose: optimisers, e.g. lm,pattern (default all)")
+    p.add_argument("--views", help="pose: 1, 2 or 1,2 (default 1,2)")
+    p.add_argument("--track-frames", type=int, default=120, help="pose: frames of the tracked deep knee bend (0: skip)")
+    p.add_argument("--slow-images", type=int, default=10,
+                   help="pose: images per set for optimisers other than lm/auto (default 10)")
     p.add_argument("--out", help="JSON report path (default: bench-WHAT.json)")
     p.set_defaults(func=cmd_bench)
     from sessions.session_cli import add_session_parser
