@@ -285,6 +285,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_register_parser(sub)
     from sessions.calibrate_cmd import add_calibrate_parser
     add_calibrate_parser(sub)
+    from sessions.track_cmd import add_track_parser
+    add_track_parser(sub)
     return parser
 
 
