@@ -59,13 +59,16 @@ frame range from the poses around it).
 
 Sequence flags: :func:`sequence_flags`
 --------------------------------------
-Frames are flagged for review when, over the tracked sequence (robust statistics: median and
-MAD scaled by 1.4826 to a normal sigma, threshold ``median + k * sigma`` with
-``k = SEQUENCE_FLAG_K = 4``, and at least ``ratio`` (1.5) times the median; only with at
-least :data:`MIN_FRAMES_FOR_STATISTICS` frames):
+Frames are flagged for review (robust statistics: residuals from the running median of
+``window`` = :data:`OUTLIER_WINDOW` (9) frames, their MAD scaled by 1.4826 to a normal sigma,
+threshold ``running median + k * sigma`` with ``k`` = :data:`SEQUENCE_FLAG_K` (4) and at least
+``ratio`` = 1.5 times the running median, so that a slow trend along the sequence is not an
+outlier; only with at least :data:`MIN_FRAMES_FOR_STATISTICS` (5) frames):
 
 ``cost_outlier``
-    the final cost is an outlier;
+    the final cost is an outlier; or it exceeds :data:`SEED_COST_RATIO` (4) times the
+    largest cost of the frames registered from a seed (catches a sequence that went wrong
+    as a whole, which a running median cannot);
 ``uncertainty_outlier``
     some bone's 1-sigma in some JointTrack DOF (``std_jts``) is an outlier among that
     bone's and DOF's values;
@@ -73,9 +76,11 @@ least :data:`MIN_FRAMES_FOR_STATISTICS` frames):
     a bone's pose deviates from the interpolation of its two neighbours (slerp of the
     rotation, linear centroid position; at an end of the sequence, the linear extrapolation
     of the two frames next to it, with twice the thresholds) by more than ``jump_mm``
-    (default 3 mm, centroid position) or ``jump_deg`` (default 3 deg), and by more than the
-    robust threshold of those deviations over the sequence (smooth fast motion has
-    large but similar deviations everywhere; a jump stands out).
+    (default :data:`JUMP_MM` = 3 mm, centroid position) or ``jump_deg`` (:data:`JUMP_DEG` =
+    3 deg), and by more than the robust threshold of those deviations over the sequence
+    (smooth fast motion has large but similar deviations everywhere; a jump stands out). A
+    jump at frame f moves the interpolations of f-1 and f+1 by half as much: only the
+    largest deviation of three neighbours is flagged.
 """
 
 from __future__ import annotations
@@ -94,7 +99,7 @@ from .progress import Cancelled, CancelToken, Progress, ProgressCallback, check_
 __all__ = [
     "track_sequence", "track_from_seeds", "plan_chains", "tracking_options", "fallback_options", "SeedSpline",
     "TrackingError", "sequence_flags", "SequenceFlags", "PREDICTORS", "SEQUENCE_FLAG_K", "JUMP_MM", "JUMP_DEG",
-    "MIN_FRAMES_FOR_STATISTICS", "RETRY_FLAGS", "OUTLIER_WINDOW",
+    "MIN_FRAMES_FOR_STATISTICS", "RETRY_FLAGS", "OUTLIER_WINDOW", "SEED_COST_RATIO",
 ]
 
 PREDICTORS = ("previous", "velocity", "spline")
@@ -102,6 +107,8 @@ PREDICTORS = ("previous", "velocity", "spline")
 SEQUENCE_FLAG_K = 4.0
 #: ... and at least this many times the median (costs and sigmas are positive and skewed).
 SEQUENCE_FLAG_RATIO = 1.5
+#: A frame whose cost exceeds this many times the largest cost of the frames registered from a seed is flagged.
+SEED_COST_RATIO = 4.0
 #: Cost and uncertainty outliers are judged against the running median of this many frames.
 OUTLIER_WINDOW = 9
 #: Pose-jump floors: centroid deviation from the neighbours' interpolation (mm) and rotation (deg).
@@ -450,15 +457,30 @@ def sequence_flags(
     jump_deg: float = JUMP_DEG,
     min_frames: int = MIN_FRAMES_FOR_STATISTICS,
     window: int = OUTLIER_WINDOW,
+    seed_frames: Iterable[int] = (),
+    seed_cost_ratio: float = SEED_COST_RATIO,
 ) -> SequenceFlags:
     """Flag frames whose cost or per-DOF uncertainty is an outlier, or whose pose jumps (module notes).
 
     ``results``: ``{frame: RegistrationResult}`` (``cost``, ``std_jts``, ``poses``, ``centres_mm``).
+    ``seed_frames``: frames registered from a seed (an analyst's or reference pose); a frame
+    whose cost exceeds ``seed_cost_ratio`` times the largest of their costs is a
+    ``cost_outlier`` too, even when most of the sequence went wrong (a running median
+    cannot see that).
     """
     out = SequenceFlags(thresholds={"k": k, "ratio": ratio, "jump_mm": jump_mm, "jump_deg": jump_deg,
                                     "min_frames": min_frames, "window": window,
                                     "sigma": "1.4826 * MAD of the residuals from the running median"})
     frames = sorted(int(f) for f in results)
+    seeded = [float(results[f].cost) for f in seed_frames if f in results and np.isfinite(results[f].cost)]
+    if seeded:
+        ref = seed_cost_ratio * max(seeded)
+        out.thresholds["seed_cost"] = {"seed_frames": sorted(int(f) for f in seed_frames if f in results),
+                                       "threshold": ref}
+        for f in frames:
+            c = float(results[f].cost)
+            if f not in seed_frames and c > ref:
+                out.add(f, "cost_outlier", f"cost {c:.4g} > {seed_cost_ratio:g} x the seed frames' {max(seeded):.4g}")
     stats = len(frames) >= min_frames
     if stats:
         w = int(window)

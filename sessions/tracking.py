@@ -275,7 +275,7 @@ def track_study(
     def finish():
         run.seconds = time.perf_counter() - t0
         if flag_sequence:
-            run.sequence = sequence_flags(run.results)
+            run.sequence = sequence_flags(run.results, seed_frames=[f for f in seeds if f in run.results])
             if run.sequence.flags:
                 with lock:
                     _store_sequence_flags(study, run, who, source)

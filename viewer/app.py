@@ -465,9 +465,10 @@ class FluorokinApp:
         self.g_starts = gui.add_dropdown("Starts", ("auto", "single", "mirror"), initial_value="auto",
                                          hint="auto: the seed plus out-of-plane tilts and the mirror pose (robust); "
                                               "single: the seed only (fast, for tracking smooth motion)")
-        self.g_predict = gui.add_dropdown("Track seed", ("previous", "velocity"), initial_value="previous",
+        self.g_predict = gui.add_dropdown("Track seed", ("previous", "velocity", "spline"), initial_value="previous",
                                           hint="each tracked frame starts from the previous frame's result, or from "
-                                               "it moved once more by the last frame-to-frame motion")
+                                               "it moved once more by the last frame-to-frame motion, or (spline) "
+                                               "from a cubic spline through the seeded frames")
         self.g_optimise = gui.add_button("Optimise this frame", color="green")
         self.g_track = gui.add_button_group("Track", ("◀ backward", "forward ▶"))
         self.g_cancel = gui.add_button("Cancel", color="red", disabled=True)
@@ -1119,38 +1120,27 @@ class FluorokinApp:
             self._finish_run(run)
 
     def _track(self, run: RunState, frames: list[int], meshes: dict) -> None:
-        from recon.track import track_sequence
+        """Track from the shown frame's poses (an anchor: not re-registered) through ``frames``, via
+        :func:`sessions.tracking.track_study` (accepted frames are carried on, results stored and
+        flagged there); this adds the slider, the live poses and the status strip."""
+        from sessions.tracking import study_seeds, track_study
 
-        accepted = {b: set(self.study.accepted_frames(b)) for b in run.bones}
-        used_contours = {}
+        predict = str(self.g_predict.value)
+        seeds = {int(run.frame): dict(run.init_poses)}
+        spline_seeds = None
+        if predict == "spline":
+            with self.db:
+                spline_seeds = {**study_seeds(self.study, run.bones), **seeds}
 
-        def views_for(frame: int):
+        def before_frame(frame: int) -> None:
             with self.lock:
                 run.frame = frame
                 run.latest = None
                 self.frame = frame
                 self._load_contours(frame)
             self._set_slider(frame)
-            out = []
-            used = False
-            for c in self.camera_names:
-                ev, u = self.evidence(c, frame, run.bones)
-                out.append(ev)
-                used |= u
-            used_contours[frame] = used
-            return out
-
-        def skip(frame: int) -> bool:
-            return all(frame in accepted[b] for b in run.bones)
-
-        def seed_for(frame: int):
-            if not skip(frame):
-                return None
-            with self.db:
-                return {b: self.study.pose(frame, b).pose for b in run.bones}
 
         def on_frame(frame: int, result) -> None:
-            self._store_result(frame, result, used_contours.get(frame, False))
             with self.lock:
                 run.frames_done += 1
                 for b in run.bones:
@@ -1160,26 +1150,21 @@ class FluorokinApp:
             run.result = result
             self.g_strip.content = self._strip_html(self._status())
 
-        track_sequence(meshes, views_for, frames, dict(run.init_poses), options=run.options, seed_for=seed_for, skip=skip,
-                       on_frame=on_frame, callback=self._progress_callback(run), cancel=run.cancel,
-                       predict=str(self.g_predict.value))
+        tracked = track_study(self.study, bones=run.bones, frames=frames, seeds=seeds, spline_seeds=spline_seeds,
+                              predict=predict, options=run.options, fallback=None, meshes=meshes,
+                              evidence=lambda c, f: self.evidence(c, f, run.bones), lock=self.db, who=self.user,
+                              source="viewer: optimise", settings={"starts": str(self.g_starts.value)},
+                              before_frame=before_frame, on_frame=on_frame, callback=self._progress_callback(run),
+                              cancel=run.cancel)
+        if tracked.cancelled:
+            raise Cancelled("tracking cancelled", tracked.results)
 
     def _store_result(self, frame: int, result, used_contours: bool) -> None:
-        flags = [f for f in result.flags if f not in _INFO_FLAGS]
-        settings = {"engine": "recon.register.register_frame", "method": result.method,
-                    "starts": str(self.g_starts.value),
-                    "iterations": int(result.iterations), "seconds": round(float(result.seconds), 3),
-                    "evidence": "image edges + user contours" if used_contours else "image edges",
-                    "engine_flags": list(result.flags)}
+        from sessions.tracking import store_result
+
         with self.db:
-            with self.study.transaction(f"optimise frame {frame}", self.user) as tx:
-                for bone, pose in result.poses.items():
-                    unc = {"std_jts": result.std_jts.get(bone), "std_local": result.std_local.get(bone),
-                           "inlier_fraction": {k: v for k, v in result.inlier_fraction.items()
-                                               if k.startswith(bone + "/")}}
-                    self.study.write_pose(tx, frame, bone, pose, "optimised", cost=float(result.cost),
-                                          uncertainty=unc, settings=settings, source="viewer: optimise",
-                                          flagged=bool(flags), flag_reason=", ".join(flags) or None)
+            store_result(self.study, frame, result, who=self.user, source="viewer: optimise",
+                         settings={"starts": str(self.g_starts.value)}, used_contours=used_contours)
 
     def _finish_run(self, run: RunState) -> None:
         with self.lock:
