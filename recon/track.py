@@ -12,8 +12,9 @@ frame). The first frame starts from ``init``; every later frame starts from a pr
 ``"previous"``
     the previous frame's result (the safe predictor at fluoroscopy frame rates);
 ``"velocity"``
-    linear extrapolation: that result moved once more by the last frame-to-frame motion
-    (follows fast smooth motion such as a sparsely sampled deep knee bend, overshoots by
+    linear extrapolation: that result moved once more by the last frame-to-frame motion (the
+    rotation about the bone's centroid repeated, the centroid moved on in a straight line;
+    follows fast smooth motion such as a sparsely sampled deep knee bend, overshoots by
     one step at turning points; only across consecutive frames, else "previous");
 ``"spline"``
     spline through the seeds: for frames between the first and the last seeded frame, a
@@ -74,7 +75,7 @@ outlier; only with at least :data:`MIN_FRAMES_FOR_STATISTICS` (5) frames):
     bone's and DOF's values;
 ``pose_jump``
     a bone's pose deviates from the interpolation of its two neighbours (slerp of the
-    rotation, linear centroid position; at an end of the sequence, the linear extrapolation
+    rotation, linear centroid position; at an end of the sequence, the ``"velocity"`` extrapolation
     of the two frames next to it, with twice the thresholds) by more than ``jump_mm``
     (default :data:`JUMP_MM` = 3 mm, centroid position) or ``jump_deg`` (:data:`JUMP_DEG` =
     3 deg), and by more than the robust threshold of those deviations over the sequence
@@ -208,9 +209,13 @@ class SeedSpline:
         return out or None
 
 
-def _velocity(last: Pose, before: Pose) -> Pose:
-    """Constant velocity: the last frame-to-frame motion (world frame) applied once more."""
-    return Pose(last.matrix @ np.linalg.inv(before.matrix) @ last.matrix)
+def _velocity(last: Pose, before: Pose, centre=None) -> Pose:
+    """Constant velocity: the last frame-to-frame rotation applied once more (world frame), and the
+    ``centre`` point (model frame; the centroid) moved on along a straight line."""
+    c = np.zeros(3) if centre is None else np.asarray(centre, float)
+    r = last.rotation @ before.rotation.T @ last.rotation
+    pos = 2.0 * last.apply(c[None])[0] - before.apply(c[None])[0]
+    return Pose.from_rt(r, pos - r @ c)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -254,6 +259,7 @@ def track_sequence(
     frames = [int(f) for f in frames]
     results: dict = {}
     current = {name: (p if isinstance(p, Pose) else Pose(p)) for name, p in init.items()}
+    centres = {n: _centre_of(meshes, n) for n in current}
     # motion samples for "velocity": (frame number or None, poses)
     history: list[tuple[int | None, dict]] = []
     if init_frame is None or not frames or int(init_frame) != frames[0]:
@@ -271,7 +277,8 @@ def track_sequence(
             (f1, p1), (f0, p0) = history[-1], history[-2]
             consecutive = f1 is not None and abs(frame - f1) == 1 and (f0 is None or abs(f1 - f0) == 1)
             if consecutive:
-                start = {n: _velocity(p1[n], p0[n]) if n in p0 and n in p1 else current[n] for n in current}
+                start = {n: _velocity(p1[n], p0[n], centres[n]) if n in p0 and n in p1 else current[n]
+                         for n in current}
         elif spline is not None:
             guess = spline(frame)
             if guess:
@@ -510,7 +517,7 @@ def sequence_flags(
                 step = 1 if prev_ is None else -1       # the side that has two neighbours
                 n1, n2 = results.get(f + step), results.get(f + 2 * step)
                 if n1 is not None and n2 is not None and b in n1.poses and b in n2.poses:
-                    pred, factor = _velocity(n1.poses[b], n2.poses[b]), 2.0
+                    pred, factor = _velocity(n1.poses[b], n2.poses[b], c), 2.0
             if pred is None:
                 continue
             d_mm = float(np.linalg.norm(pose.apply(c[None])[0] - pred.apply(c[None])[0]))
