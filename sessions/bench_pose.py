@@ -21,7 +21,7 @@ Each bone (femur; tibia with the fibula attached, Fregly's "tibia/fibula") is re
 alone by :func:`recon.register.register_frame` with the default
 :class:`~recon.register.RegistrationOptions` of every optimiser in ``methods`` (default
 :data:`recon.register.METHODS`), except ``edge_offset_px``, set per modality from the
-edge-bias calibration below. Starts: the truth perturbed (seeded, the same start for every
+edge-bias calibration below (per modality and bone). Starts: the truth perturbed (seeded, the same start for every
 optimiser) by uniform +/- 3 mm in x and y, +/- 20 mm in z (camera 1's line of sight) and
 +/- 4 deg about each camera axis through the bone's anatomical origin (Fregly's pose
 parameters; about the centroid of a whole femur, 4 deg would swing the knee end by ~15 mm)
@@ -40,9 +40,12 @@ outlier removal); "gross" counts results more than 5 deg or 10 mm off.
 
 Edge bias (item 6)
 ------------------
-Calibration: on separate images (other seeds) of each modality the signed offset of the
-image edges from the projected true outline is measured (:func:`recon.accuracy.edge_offsets_px`);
-its median becomes ``edge_offset_px`` for that modality. Before/after, on sets 1 and 2
+Calibration, per modality (attenuated, flat) on separate images (other seeds): the signed
+offset of the image edges from the projected true outline (:func:`recon.accuracy.edge_offsets_px`;
+attenuated bone edges lie ~1.2 px inside it), then per bone the ``edge_offset_px`` that
+zeroes the mean out-of-plane error of registrations started from the truth (a secant step
+from the outline median; the fit does not weigh every outline point alike, so the median
+under-corrects). Before/after, on sets 1 and 2
 (single-plane, and set 2 biplane) with the default optimiser: no correction
 (``edge_offset_px = 0``), the calibrated edge offset, Zhang's scale factor fitted per frame
 (``fit_scale``, no offset), and Zhang's constant scale factor (the model scaled by the mean
@@ -125,7 +128,6 @@ DEFAULT_SUBJECTS = (3, 17, 42, 120, 230)
 BONES = ("femur", "tibia")
 FAST_METHODS = ("lm", "auto")
 GROSS_DEG, GROSS_MM = 5.0, 10.0
-_CALIBRATION_IMAGES = 10
 
 
 # ---------------------------------------------------------------------------------------------
@@ -229,9 +231,11 @@ def _summary(records: list[dict]) -> dict:
         for f in r["flags"]:
             flags[f] = flags.get(f, 0) + 1
     scales = [r["scale"] for r in records if r.get("scale") is not None]
+    good = np.array([not r["gross"] for r in records], bool)
     return {
         "n": len(records),
         "dofs": bias_precision(errs, DOFS) if len(records) else {},
+        "dofs_without_gross": bias_precision(errs[good], DOFS) if good.sum() else {},
         "median_s_per_frame": float(np.median(secs)) if len(secs) else None,
         "median_ms_per_evaluation": float(np.median(1e3 * secs / evals)) if len(secs) else None,
         "median_evaluations": float(np.median(evals)) if len(evals) else None,
@@ -244,29 +248,59 @@ def _summary(records: list[dict]) -> dict:
 
 
 def _calibrate_edge_offsets(subjects, cams, seed: int, images: int, say) -> dict:
-    """Median edge offset (px, + inward) per modality on calibration images (seeds unused elsewhere)."""
-    from recon.accuracy import edge_offsets_px
+    """``edge_offset_px`` per modality and bone, calibrated on images (seeds) not used elsewhere.
+
+    1. Geometry: the median offset of the image edges from the projected true outline
+       (:func:`recon.accuracy.edge_offsets_px`, px, + inward).
+    2. Registration: from the true poses (one start), the mean out-of-plane error with that
+       offset and with 0.3 px more; the secant step to zero mean z error gives the bone's offset
+       (the outline points do not all weigh the same in the fit), checked once more.
+    """
+    from recon.accuracy import edge_offsets_px, pose_errors
     from recon.costs import frame_evidence
     from recon.pose import Pose
+    from recon.register import RegistrationOptions, register_frame
 
     frames = _frames("random", subjects, cams[:1], images, seed + 1000)
     out = {}
     for modality, flat in (("attenuated", False), ("flat", True)):
         per_bone = {b: [] for b in BONES}
+        scenes = []
         for k, (si, poses) in enumerate(frames):
             sub = subjects[si]
             img = sub.images(poses, cams[:1], flat, (seed + 1000, k))[0]
             ev = frame_evidence(img, cams[0])
+            scenes.append((sub, poses, ev))
             for b in BONES:
                 per_bone[b].append(edge_offsets_px(sub.models[b], Pose(poses[b]), ev))
         allv = np.concatenate([np.concatenate(v) for v in per_bone.values()])
+        geometric = float(np.median(allv))
+
+        def mean_z(bone, offset):
+            opts = RegistrationOptions(edge_offset_px=float(offset), starts="single")
+            z = [pose_errors(register_frame(sub.models[bone], [ev], Pose(poses[bone]), options=opts).pose,
+                             poses[bone])[2] for sub, poses, ev in scenes]
+            return float(np.mean(z))
+
+        fitted, steps = {}, {}
+        for b in BONES:
+            o0, o1 = geometric, geometric + 0.3
+            z0, z1 = mean_z(b, o0), mean_z(b, o1)
+            o = o0 if abs(z1 - z0) < 1e-9 else o0 - z0 * (o1 - o0) / (z1 - z0)
+            o = round(float(np.clip(o, o0 - 1.0, o0 + 1.0)), 2)
+            steps[b] = {"offsets_px": [o0, o1, o], "mean_z_error_mm": [z0, z1, mean_z(b, o)]}
+            fitted[b] = o
         out[modality] = {
-            "edge_offset_px": round(float(np.median(allv)), 2),
+            "edge_offset_px": fitted,
+            "outline_median_px": geometric,
             "p25_px": float(np.percentile(allv, 25)), "p75_px": float(np.percentile(allv, 75)),
             "points": int(len(allv)), "images": len(frames),
-            "per_bone_median_px": {b: float(np.median(np.concatenate(v))) for b, v in per_bone.items()},
+            "per_bone_outline_median_px": {b: float(np.median(np.concatenate(v))) for b, v in per_bone.items()},
+            "registration_calibration": steps,
         }
-        say(f"edge offset, {modality}: median {out[modality]['edge_offset_px']:.2f} px over {len(allv)} outline points")
+        say(f"edge offset, {modality}: outline median {geometric:.2f} px; calibrated "
+            + ", ".join(f"{b} {o:.2f} px (mean z {steps[b]['mean_z_error_mm'][0]:+.2f} -> "
+                        f"{steps[b]['mean_z_error_mm'][2]:+.2f} mm)" for b, o in fitted.items()))
     return out
 
 
@@ -304,8 +338,8 @@ def _accuracy(subjects, set_no: str, cams, images: int, methods, slow_images: in
         for m in methods:
             if m not in FAST_METHODS and k >= slow_images:
                 continue
-            opts = RegistrationOptions(method=m, edge_offset_px=offset)
             for b in BONES:
+                opts = RegistrationOptions(method=m, edge_offset_px=offset[b])
                 res, secs = _register(sub.models[b], b, evs, starts[b], opts)
                 out[m][b].append({**_record(res, sub.models[b], b, poses[b], secs), "image": k,
                                   "subject": sub.index})
@@ -340,7 +374,7 @@ def _edge_bias(subjects, frames, set_no, views, corrected_records, offsets, say)
                 res, secs = _register(sub.models[b], b, evs, starts[b], opts)
                 recs[b].append(_record(res, sub.models[b], b, poses[b], secs))
         variants[label] = recs
-    variants[f"edge offset {off:g} px (calibrated)"] = corrected_records
+    variants[f"edge offset femur {off['femur']:g} px, tibia {off['tibia']:g} px (calibrated)"] = corrected_records
     # Zhang's constant scale factor: the model scaled about its centroid by the mean fitted factor
     fitted = variants["scale factor fitted per frame (Zhang; offset 0)"]
     lam = {}
@@ -387,7 +421,9 @@ def _speed(subject: _Subject, cams, frames: int, runs: int, offsets: dict, seed:
     rig = FluoroscopeSettings()
     mot = deep_knee_bend(subject.knee, frames, seed=seed, knee_position_mm=rig.knee_position_mm)
     images = [subject.images(mot.poses(k), [cam], False, (seed, 99, k))[0] for k in range(frames)]
-    opts, opts_source = _tracking_options(offsets["attenuated"]["edge_offset_px"])
+    per_bone_offset = offsets["attenuated"]["edge_offset_px"]
+    # one edge offset serves both bones when they are registered jointly: their mean
+    opts, opts_source = _tracking_options(round(float(np.mean(list(per_bone_offset.values()))), 2))
     # -- re-register a frame from its neighbour's pose, one bone at a time
     picks = np.unique(np.linspace(1, frames - 1, min(max(int(runs), 1), frames - 1)).round().astype(int))
     per_bone = {b: [] for b in BONES}
@@ -397,7 +433,8 @@ def _speed(subject: _Subject, cams, frames: int, runs: int, offsets: dict, seed:
         for b in BONES:
             start = Pose(mot.poses(k - 1)[b])
             t0 = time.perf_counter()
-            res = register_frame({b: subject.models[b]}, [ev], {b: start}, options=opts)
+            res = register_frame({b: subject.models[b]}, [ev], {b: start},
+                                 options=replace(opts, edge_offset_px=per_bone_offset[b]))
             per_bone[b].append((time.perf_counter() - t0) * 1e3)
             err_bone[b].append(pose_errors(res.poses[b], mot.poses(k)[b]).tolist())
     say(f"neighbour re-registration: {len(picks)} frames per bone")
@@ -453,18 +490,32 @@ def _targets(acc: dict, speed: dict | None, methods) -> list[dict]:
     for m in methods:
         r = acc.get("2/1", {}).get(m, {}).get("femur")
         if r and r["n"] > 1:
-            d = r["dofs"]
-            inplane = max(d["x_mm"]["precision"], d["y_mm"]["precision"])
-            rot = max(d[k]["precision"] for k in ("rx_deg", "ry_deg", "rz_deg"))
+            d, g = r["dofs"], r["dofs_without_gross"]
+            note = f"n = {r['n']}, {r['gross']} gross"
+
+            def both(f, unit, _d=d, _g=g, _r=r):
+                text = f"{f(_d):.3f} {unit}"
+                if _r["gross"] and _g:
+                    text += f" ({f(_g):.3f} without the gross)"
+                return text
+
+            def inplane(x):
+                return max(x["x_mm"]["precision"], x["y_mm"]["precision"])
+
+            def rot(x):
+                return max(x[k]["precision"] for k in ("rx_deg", "ry_deg", "rz_deg"))
+
             rows += [
                 _target(f"{m}: set 2 single-plane femur in-plane precision (x, y)", f"<= {T['single_set2_femur_inplane_precision_mm']} mm",
-                        f"{inplane:.3f} mm", inplane <= T["single_set2_femur_inplane_precision_mm"], f"n = {r['n']}"),
+                        both(inplane, "mm"), inplane(d) <= T["single_set2_femur_inplane_precision_mm"], note),
                 _target(f"{m}: set 2 single-plane femur out-of-plane precision (z)", f"<= {T['single_set2_femur_z_precision_mm']} mm",
-                        f"{d['z_mm']['precision']:.3f} mm", d["z_mm"]["precision"] <= T["single_set2_femur_z_precision_mm"]),
+                        both(lambda x: x["z_mm"]["precision"], "mm"),
+                        d["z_mm"]["precision"] <= T["single_set2_femur_z_precision_mm"], note),
                 _target(f"{m}: set 2 single-plane femur |z bias| (edge-bias corrected)", f"<= {T['single_set2_femur_z_abs_bias_mm']} mm",
-                        f"{d['z_mm']['bias']:+.3f} mm", abs(d["z_mm"]["bias"]) <= T["single_set2_femur_z_abs_bias_mm"]),
+                        both(lambda x: x["z_mm"]["bias"], "mm"),
+                        abs(d["z_mm"]["bias"]) <= T["single_set2_femur_z_abs_bias_mm"], note),
                 _target(f"{m}: set 2 single-plane femur rotation precision", f"<= {T['single_set2_femur_rotation_precision_deg']} deg",
-                        f"{rot:.3f} deg", rot <= T["single_set2_femur_rotation_precision_deg"]),
+                        both(rot, "deg"), rot(d) <= T["single_set2_femur_rotation_precision_deg"], note),
             ]
         for b in BONES:
             r = acc.get("3/1", {}).get(m, {}).get(b)
@@ -478,7 +529,8 @@ def _targets(acc: dict, speed: dict | None, methods) -> list[dict]:
                         worse.append(f"{dof} bias {s['bias']:+.3g} (significant) vs {fb:+g}")
                 rows.append(_target(f"{m}: set 3 single-plane {b} vs Fregly Table 2 set 3, every DOF",
                                     "precision <= Fregly's; |bias| <= Fregly's or not significant",
-                                    "all DOFs as good" if not worse else "; ".join(worse), not worse, f"n = {r['n']}"))
+                                    "all DOFs as good" if not worse else "; ".join(worse), not worse,
+                                    f"n = {r['n']}, {r['gross']} gross"))
         for key, row in acc.items():
             set_no, views = key.split("/")
             if views != "2":
@@ -492,10 +544,11 @@ def _targets(acc: dict, speed: dict | None, methods) -> list[dict]:
                 rp = max(d[k]["precision"] for k in ("rx_deg", "ry_deg", "rz_deg"))
                 tb = max(abs(d[k]["bias"]) for k in ("x_mm", "y_mm", "z_mm"))
                 rb = max(abs(d[k]["bias"]) for k in ("rx_deg", "ry_deg", "rz_deg"))
+                note = f"n = {r['n']}, {r['gross']} gross"
                 rows.append(_target(f"{m}: set {set_no} biplane {b} translation precision", f"<= {T['biplane_translation_precision_mm']} mm",
-                                    f"{tp:.3f} mm (max |bias| {tb:.3f})", tp <= T["biplane_translation_precision_mm"], f"n = {r['n']}"))
+                                    f"{tp:.3f} mm (max |bias| {tb:.3f})", tp <= T["biplane_translation_precision_mm"], note))
                 rows.append(_target(f"{m}: set {set_no} biplane {b} rotation precision", f"<= {T['biplane_rotation_precision_deg']} deg",
-                                    f"{rp:.3f} deg (max |bias| {rb:.3f})", rp <= T["biplane_rotation_precision_deg"], f"n = {r['n']}"))
+                                    f"{rp:.3f} deg (max |bias| {rb:.3f})", rp <= T["biplane_rotation_precision_deg"], note))
     if speed:
         for b, st in speed["neighbour_ms"].items():
             rows.append(_target(f"re-register a frame from its neighbour's pose ({b})",
@@ -523,7 +576,8 @@ def _parse_list(value, allowed, what):
 
 
 def bench_pose(images: int = 30, *, sets=None, methods=None, views=None, runs: int = 20, track_frames: int = 120,
-               slow_images: int = 10, subjects=DEFAULT_SUBJECTS, seed: int = 0, edge_bias: bool = True,
+               slow_images: int = 10, calibration_images: int = 10, subjects=DEFAULT_SUBJECTS, seed: int = 0,
+               edge_bias: bool = True,
                speed: bool = True, populations: dict | None = None, echo=None) -> dict:
     """Run the benchmark (see the module notes); returns a JSON-ready report.
 
@@ -531,7 +585,8 @@ def bench_pose(images: int = 30, *, sets=None, methods=None, views=None, runs: i
     :data:`recon.register.METHODS`; ``views``: subset of 1, 2; ``runs``: frames re-registered
     from their neighbour per bone; ``track_frames``: length of the tracked deep knee bend (0:
     no speed section); ``slow_images``: images per set for optimisers other than lm/auto;
-    ``echo``: a progress printer or None.
+    ``calibration_images``: images per modality for the edge-offset calibration; ``echo``: a
+    progress printer or None.
     """
     from recon.register import METHODS
     from recon.synth import fluoroscope_cameras
@@ -541,6 +596,9 @@ def bench_pose(images: int = 30, *, sets=None, methods=None, views=None, runs: i
     images, runs, track_frames, slow_images = int(images), int(runs), int(track_frames), int(slow_images)
     if images < 2:
         raise ValueError(f"--images must be at least 2 (a precision needs two errors), got {images}")
+    calibration_images = int(calibration_images)
+    if calibration_images < 1:
+        raise ValueError(f"--calibration-images must be at least 1, got {calibration_images}")
     if runs < 1:
         raise ValueError(f"--runs must be at least 1, got {runs}")
     if track_frames < 0 or track_frames == 1:
@@ -552,7 +610,7 @@ def bench_pose(images: int = 30, *, sets=None, methods=None, views=None, runs: i
     subject_list = _load_subjects(subjects, populations)
     say(f"subjects {', '.join(str(s.index) for s in subject_list)}")
     cams_by_views = {v: fluoroscope_cameras(v) for v in views}
-    offsets = _calibrate_edge_offsets(subject_list, fluoroscope_cameras(1), seed, _CALIBRATION_IMAGES, say)
+    offsets = _calibrate_edge_offsets(subject_list, fluoroscope_cameras(1), seed, calibration_images, say)
 
     accuracy, raw, kept = {}, {}, {}
     for v in views:
@@ -670,10 +728,18 @@ def format_table(report: dict) -> str:
     lines += ["", "## Edge bias (item 6)", "",
               "Calibration (true poses, separate images): offset of the image's sub-pixel edges from the projected "
               "true outline, px, positive = inside the outline.", "",
-              "| modality | median (used as edge_offset_px) | p25 | p75 | femur | tibia | points |", "|---|---|---|---|---|---|---|"]
+              "| modality | outline median | p25 | p75 | femur / tibia median | points | edge_offset_px calibrated (femur, tibia) | mean z error from the truth before -> after |",
+              "|---|---|---|---|---|---|---|---|"]
     for mod, c in cal.items():
-        lines.append(f"| {mod} | {c['edge_offset_px']:.2f} | {c['p25_px']:.2f} | {c['p75_px']:.2f} | "
-                     f"{c['per_bone_median_px']['femur']:.2f} | {c['per_bone_median_px']['tibia']:.2f} | {c['points']} |")
+        rc = c["registration_calibration"]
+        lines.append(f"| {mod} | {c['outline_median_px']:.2f} | {c['p25_px']:.2f} | {c['p75_px']:.2f} | "
+                     f"{c['per_bone_outline_median_px']['femur']:.2f} / {c['per_bone_outline_median_px']['tibia']:.2f} | "
+                     f"{c['points']} | {c['edge_offset_px']['femur']:.2f}, {c['edge_offset_px']['tibia']:.2f} | "
+                     + "; ".join(f"{b} {r['mean_z_error_mm'][0]:+.2f} -> {r['mean_z_error_mm'][2]:+.2f} mm"
+                                 for b, r in rc.items()) + " |")
+    lines += ["", "Calibration: the outline median is where the edges lie; registering the calibration images from "
+                  "the truth with it and with 0.3 px more, the secant step to zero mean z error gives each bone's "
+                  "edge_offset_px (used for every registration below)."]
     for sec in report["edge_bias"]:
         lines += ["", f"Before/after, set {sec['set']} ({SETS[sec['set']][2]}), "
                       f"{'single-plane' if sec['views'] == 1 else 'biplane'}, optimiser {sec['method']}:", "",

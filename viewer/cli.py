@@ -157,7 +157,7 @@ def cmd_bench(args) -> int:
 
         report = bench_pose.bench_pose(images=args.images, sets=args.sets, methods=args.methods, views=args.views,
                                        runs=args.runs, track_frames=args.track_frames, slow_images=args.slow_images,
-                                       echo=lambda text: print(text, file=sys.stderr, flush=True))
+                                       calibration_images=args.calibration_images, echo=lambda text: print(text, file=sys.stderr, flush=True))
         table = bench_pose.format_table
     else:  # "session": argparse restricts the choices
         from sessions import bench_session
@@ -275,6 +275,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--track-frames", type=int, default=120, help="pose: frames of the tracked deep knee bend (0: skip)")
     p.add_argument("--slow-images", type=int, default=10,
                    help="pose: images per set for optimisers other than lm/auto (default 10)")
+    p.add_argument("--calibration-images", type=int, default=10,
+                   help="pose: images per modality for the edge-offset calibration (default 10)")
     p.add_argument("--out", help="JSON report path (default: bench-WHAT.json)")
     p.set_defaults(func=cmd_bench)
     from sessions.session_cli import add_session_parser
