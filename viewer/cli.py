@@ -285,6 +285,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_view_parser(sub)
     from sessions.register_cmd import add_register_parser
     add_register_parser(sub)
+    from sessions.reconstruct_cmd import add_reconstruct_parser
+    add_reconstruct_parser(sub)
     from sessions.calibrate_cmd import add_calibrate_parser
     add_calibrate_parser(sub)
     from sessions.track_cmd import add_track_parser

@@ -1,0 +1,699 @@
+"""Two-stage shape + pose reconstruction of femur and tibia over a fluoroscopy sequence (KPCA paper §2.2).
+
+Inputs are numpy and recon objects only (no files): a :class:`ShapeModel` per bone (a linear
+PCA or a kernel-PCA model expressed in the bone's *model frame*, see :func:`pca_shape_model`,
+:func:`kpca_shape_model`), the per-frame evidence (one :class:`recon.costs.FrameEvidence` per
+camera: single-plane or biplane) and an initial pose of every bone in every frame (accepted
+poses of a study, or a tracked sequence). :func:`reconstruct_sequence` returns a
+:class:`ReconstructionResult`: the meshes (the shape model's vertex order, in the model
+frame), the per-frame poses, the shape coefficients, the cost history and timings.
+
+Cost
+----
+``cost(z, poses) = mean_f FrameCost_f(meshes(z), poses_f) + prior_weight * |z|^2``: the
+registration's edge term (:class:`recon.costs.FrameCost`: distance of the projected
+occluding contour to the sub-pixel image edges, truncated, with polarity and the
+edge-bias offset) averaged over the frames, femur and tibia together with the collision
+penalty (:class:`recon.costs.CollisionPenalty`; the paper's eq. 18 collision score is not
+in the tree yet), plus a Mahalanobis prior on the shape: ``z`` are the shape coefficients in
+units of their standard deviation (PCA: ``score / sqrt(variance)``; KPCA: ``theta /
+sqrt(lambda)``), so ``|z|^2`` is the squared Mahalanobis distance from the mean shape.
+
+Stages (``ReconstructionOptions.strategy``)
+-------------------------------------------
+Stage 1 always registers every frame with the current shape (the mean at first) by
+:func:`recon.register.register_frame` (both bones jointly, LM with the default starts).
+
+``"alternate"`` (the paper): then repeat {stage 2: the shape coefficients with every pose
+fixed, over all frames; stage 1 again from the previous poses (single start, fine
+truncations)} until the cost falls by less than ``tol`` (relative) or ``rounds`` rounds.
+Stage 2 is Gauss-Newton/LM (``shape_optimiser="gn"``) or the paper's pattern search
+(``"pattern"``: poll +/- a step along each coefficient, move to the best improvement and
+double that step, else halve every step).
+
+``"joint"`` (default, the fast path): after stage 1, one Levenberg-Marquardt over the shape
+coefficients *and* every frame's poses together (a bundle adjustment: the normal equations
+have one 12x12 pose block per frame coupled only through the shape block, solved by the
+Schur complement in O(frames)). Alternating pose and shape crawls along the valley where a
+larger bone sits further from the source (in a single view, a bone scaled by ``s`` about
+the X-ray source projects exactly as before); the joint step moves along it directly.
+
+Shape Jacobian
+--------------
+Vertices are ``v(z)`` (PCA: ``mean + modes @ (sd * z)``, linear; KPCA: the pre-image of
+Algorithm 1, differentiated by finite differences, 3-D only and cheap). Each edge residual
+depends on one contour point ``p`` of one bone, so its derivative w.r.t. that point's world
+position is exactly the registration Jacobian's translation columns of that bone (a
+translation moves every point alike); the chain rule ``dr/dz = dr/dX . R . dv_i/dz`` uses the
+nearest vertex ``i`` of the contour point (the point slides along the contour as the shape
+changes, which is tangential and first-order free). Collision residuals use the query
+vertex's own derivative (the other surface's motion is neglected). The residual itself is
+always re-evaluated exactly (fresh contours), and an LM step is kept only if the true cost
+falls.
+
+Progress and cancellation follow :mod:`recon.progress`: ``callback(Progress)`` for every
+iteration (stage-1 registrations are relayed with the stage prefixed ``"stage 1 frame F"``;
+shape iterations report the first frame's poses and ``shape_params`` = ``{bone: z}``), and a
+set :class:`~recon.progress.CancelToken` stops within one iteration, raising
+:class:`~recon.progress.Cancelled` whose ``partial`` is a :class:`ReconstructionResult`
+with the best shape and poses so far (``cancelled=True``).
+
+Viewer / API seam: ``reconstruct_sequence(models, views, init_poses, options=..., callback=...,
+cancel=...) -> ReconstructionResult`` -- models ``{bone: ShapeModel}``, views ``{frame:
+[FrameEvidence per camera]}``, init_poses ``{frame: {bone: Pose}}`` (model -> camera 1).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .costs import BoneState, CollisionPenalty, CostWeights, FrameCost, apply_step, model_centre
+from .mesh import SurfaceMesh
+from .pose import Pose
+from .progress import Cancelled, CancelToken, Progress, ProgressCallback
+from .shape_data import apply_transform, similarity_transform
+
+__all__ = [
+    "ShapeModel", "pca_shape_model", "kpca_shape_model", "model_frame_transform", "ReconstructionOptions",
+    "ReconstructionResult", "reconstruct_sequence", "STRATEGIES", "SHAPE_OPTIMISERS",
+]
+
+STRATEGIES = ("joint", "alternate")
+SHAPE_OPTIMISERS = ("gn", "pattern")
+
+
+# ---------------------------------------------------------------------------------------------
+# Shape models in a bone's model frame
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class ShapeModel:
+    """A bone's shape model in its model frame, parameterised by standardised coefficients ``z``.
+
+    kind : "pca" or "kpca". template : the mean-shape :class:`SurfaceMesh` (faces, vertex order).
+    sd : (K,) standard deviation of each raw coefficient (PCA scores mm; KPCA theta).
+    Use :meth:`vertices`, :meth:`jacobian` (N, 3, K) per unit of ``z``, :meth:`coefficients`
+    (raw scores / theta).
+    """
+
+    name: str
+    kind: str
+    template: SurfaceMesh
+    sd: np.ndarray
+    _vertices: object = field(repr=False)
+    _jacobian: object = field(repr=False)
+
+    @property
+    def n_params(self) -> int:
+        return len(self.sd)
+
+    @property
+    def n_vertices(self) -> int:
+        return self.template.n_vertices
+
+    def vertices(self, z) -> np.ndarray:
+        return np.asarray(self._vertices(np.asarray(z, float)), float).reshape(-1, 3)
+
+    def jacobian(self, z) -> np.ndarray:
+        return self._jacobian(np.asarray(z, float))
+
+    def mesh(self, z) -> SurfaceMesh:
+        return self.template.with_vertices(self.vertices(z))
+
+    def coefficients(self, z) -> np.ndarray:
+        return np.asarray(z, float) * self.sd
+
+
+def model_frame_transform(shape_mean, model_vertices) -> np.ndarray:
+    """The rigid 4x4 taking a shape model's frame (e.g. the aligned population frame) onto a
+    bone model's frame, from corresponding vertices (the study's model must have the shape
+    model's vertex count and order)."""
+    a = np.asarray(shape_mean, float).reshape(-1, 3)
+    b = np.asarray(model_vertices, float).reshape(-1, 3)
+    if a.shape != b.shape:
+        raise ValueError(f"the shape model has {len(a)} vertices but the bone model has {len(b)}: "
+                         "they must be in the same vertex order (an SSM mesh)")
+    return similarity_transform(a, b, scaling=False)
+
+
+def pca_shape_model(pca, faces, *, to_model=None, n_components: int | None = None, name: str = "bone") -> ShapeModel:
+    """A :class:`recon.ssm.PCAModel` as a :class:`ShapeModel`; ``to_model`` (4x4 rigid) maps the
+    PCA's frame into the bone's model frame."""
+    k = pca.n_components if n_components is None else int(n_components)
+    if not 1 <= k <= pca.n_components:
+        raise ValueError(f"n_components must be in 1..{pca.n_components}, got {n_components}")
+    m = np.eye(4) if to_model is None else np.asarray(to_model, float)
+    r = m[:3, :3]
+    mean = apply_transform(m, pca.mean.reshape(-1, 3))
+    sd = np.sqrt(np.asarray(pca.variances_mm2[:k], float))
+    basis = np.einsum("ij,njk->nik", r, pca.components[:, :k].reshape(-1, 3, k)) * sd  # (N, 3, K) per unit z
+    basis.setflags(write=False)
+    flat = basis.reshape(-1, k)
+
+    def vertices(z):
+        return mean + (flat @ z).reshape(-1, 3)
+
+    def jacobian(z):
+        return basis
+
+    template = SurfaceMesh(mean, faces, name=name)
+    return ShapeModel(name, "pca", template, sd, vertices, jacobian)
+
+
+def kpca_shape_model(kpca, faces, *, to_model=None, n_components: int | None = None, n_neighbours=None,
+                     fd_step: float = 0.05, name: str = "bone") -> ShapeModel:
+    """A :class:`recon.kpca.KernelPCA` as a :class:`ShapeModel`: vertices are the pre-image
+    (Algorithm 1) of the feature-space point ``theta = sd * z``; the Jacobian is a central
+    finite difference of the pre-image (``fd_step`` in units of z)."""
+    k = kpca.n_components if n_components is None else int(n_components)
+    if not 1 <= k <= kpca.n_components:
+        raise ValueError(f"n_components must be in 1..{kpca.n_components}, got {n_components}")
+    m = np.eye(4) if to_model is None else np.asarray(to_model, float)
+    sd = np.sqrt(np.asarray(kpca.eigenvalues[:k], float))
+
+    def vertices(z):
+        return apply_transform(m, kpca.preimage(sd * z, n_neighbours))
+
+    def jacobian(z):
+        n = kpca.n_vertices
+        out = np.empty((n, 3, k))
+        for j in range(k):
+            e = np.zeros(k)
+            e[j] = fd_step
+            out[:, :, j] = (vertices(z + e) - vertices(z - e)) / (2 * fd_step)
+        return out
+
+    template = SurfaceMesh(vertices(np.zeros(k)), faces, name=name)
+    return ShapeModel(name, "kpca", template, sd, vertices, jacobian)
+
+
+# ---------------------------------------------------------------------------------------------
+# Options and result
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ReconstructionOptions:
+    """Settings of :func:`reconstruct_sequence`.
+
+    strategy : "joint" (stage 1, then shape and poses together) or "alternate" (the paper).
+    shape_optimiser : stage 2 of "alternate": "gn" (Gauss-Newton/LM) or "pattern".
+    rounds : most stage-1/stage-2 rounds ("alternate"), or joint passes ("joint").
+    registration : :class:`recon.register.RegistrationOptions` of the first stage-1 pass
+        (default: LM, default starts, internal contours too).
+    refine_registration : stage-1 options of later rounds (default: single start, 10/5 px).
+    truncations_px : coarse-to-fine truncations of the shape (and joint) stage.
+    prior_weight : weight of ``|z|^2`` against the frame-averaged edge cost.
+    max_iterations : LM iterations (pattern: polls) per truncation of the shape stage.
+    tol : relative cost decrease that ends a stage / the alternation.
+    max_step_sd : largest change of any ``z`` per LM step.
+    contour, edge_offset_px, polarity, spacing_px, collision_weight, collision_tolerance_mm :
+        the frame cost (see :class:`recon.costs.FrameCost`).
+    """
+
+    strategy: str = "joint"
+    shape_optimiser: str = "gn"
+    rounds: int = 2
+    registration: object = None
+    refine_registration: object = None
+    truncations_px: tuple = (20.0, 10.0, 5.0)
+    prior_weight: float = 2e-4
+    max_iterations: int = 15
+    tol: float = 1e-3
+    max_step_sd: float = 2.0
+    contour: str = "all"
+    edge_offset_px: float = 0.5
+    polarity: int = 1
+    spacing_px: float = 2.0
+    collision_weight: float = 1.0
+    collision_tolerance_mm: float = 0.5
+    pattern_step_sd: float = 0.5
+    outlier_factor: float = 3.0
+    outlier_min_cost: float = 0.08
+    pattern_min_step_sd: float = 0.02
+
+    def __post_init__(self):
+        if self.strategy not in STRATEGIES:
+            raise ValueError(f"strategy must be one of {STRATEGIES}, got {self.strategy!r}")
+        if self.shape_optimiser not in SHAPE_OPTIMISERS:
+            raise ValueError(f"shape_optimiser must be one of {SHAPE_OPTIMISERS}, got {self.shape_optimiser!r}")
+        if int(self.rounds) < 1:
+            raise ValueError("rounds must be >= 1")
+        if not (self.prior_weight >= 0):
+            raise ValueError("prior_weight must be >= 0")
+        if not self.truncations_px or any(not float(t) > 0 for t in self.truncations_px):
+            raise ValueError("truncations must be positive pixel distances")
+
+    def stage1_options(self, first: bool, n_views: int):
+        from .register import RegistrationOptions
+
+        common = dict(contour=self.contour, edge_offset_px=self.edge_offset_px, polarity=self.polarity,
+                      spacing_px=self.spacing_px, collision_tolerance_mm=self.collision_tolerance_mm,
+                      weights=CostWeights(collision=self.collision_weight))
+        if first:  # biplane: one start (no mirror ambiguity); single-plane: the default starts
+            return self.registration or RegistrationOptions(method="lm", starts="auto" if n_views == 1 else "single",
+                                                            **common)
+        return self.refine_registration or RegistrationOptions(
+            method="lm", starts="single", truncations_px=(10.0, 5.0), depth_search_mm=0.0, inplane_first=False,
+            **common)
+
+
+@dataclass
+class ReconstructionResult:
+    """What :func:`reconstruct_sequence` found.
+
+    bones : bone names in parameter order. meshes : ``{bone: SurfaceMesh}`` (model frame, the
+    shape model's vertex order). poses : ``{frame: {bone: Pose}}`` (model -> camera 1).
+    z : standardised coefficients per bone; coefficients : raw ones (PCA scores mm, KPCA theta).
+    cost, terms : final cost (edge terms frame-averaged + prior) and its parts.
+    history : one dict per stage / iteration (stage, cost, terms, seconds since the start).
+    timings : seconds per stage kind ("stage1", "shape", "joint", "total").
+    """
+
+    bones: list
+    meshes: dict
+    poses: dict
+    z: dict
+    coefficients: dict
+    cost: float
+    terms: dict
+    history: list = field(default_factory=list)
+    timings: dict = field(default_factory=dict)
+    iterations: int = 0
+    rounds: int = 0
+    converged: bool = False
+    cancelled: bool = False
+    frames: list = field(default_factory=list)
+    strategy: str = "joint"
+    flags: dict = field(default_factory=dict)
+    left_out: list = field(default_factory=list)
+
+
+# ---------------------------------------------------------------------------------------------
+# The sequence cost
+# ---------------------------------------------------------------------------------------------
+class _SequenceCost:
+    def __init__(self, models: list, views: dict, frames: list, options: ReconstructionOptions, names: list):
+        self.models = models
+        self.views = views
+        self.frames = frames
+        self.active = list(frames)  # the frames the cost averages over (outlier frames are left out)
+        self.o = options
+        self.names = names
+        self.sizes = [m.n_params for m in models]
+        self.offsets = np.concatenate([[0], np.cumsum(self.sizes)]).astype(int)
+        self.n_shape = int(self.offsets[-1])
+        self.weights = CostWeights(collision=options.collision_weight)
+        self._mesh_cache: tuple | None = None
+
+    def split(self, z):
+        return [np.asarray(z[self.offsets[i]:self.offsets[i + 1]], float) for i in range(len(self.models))]
+
+    def meshes(self, z):
+        key = np.asarray(z, float).tobytes()
+        if self._mesh_cache is not None and self._mesh_cache[0] == key:
+            return self._mesh_cache[1]
+        meshes = [m.mesh(zi) for m, zi in zip(self.models, self.split(z))]
+        collision = None
+        if len(meshes) == 2 and self.weights.collision > 0:
+            collision = CollisionPenalty(meshes[0], meshes[1], tolerance_mm=self.o.collision_tolerance_mm)
+        self._mesh_cache = (key, (meshes, collision))
+        return meshes, collision
+
+    def frame_cost(self, z, frame, tau):
+        meshes, collision = self.meshes(z)
+        return FrameCost(meshes, self.views[frame], tau, weights=self.weights, spacing_px=self.o.spacing_px,
+                         collision=collision, contour=self.o.contour, edge_offset_px=self.o.edge_offset_px,
+                         polarity=self.o.polarity)
+
+    def evaluate(self, z, states: dict, tau: float, *, jacobian: bool, pose_jacobian: bool = False):
+        """Total cost and, with ``jacobian``, per frame ``(r, Jz, Jp)``."""
+        z = np.asarray(z, float)
+        nf = len(self.active)
+        s = 1.0 / math.sqrt(nf)
+        total = 0.0
+        terms: dict = {}
+        blocks = []
+        meshes, collision = self.meshes(z)
+        if jacobian:
+            jv = [m.jacobian(zi) for m, zi in zip(self.models, self.split(z))]
+            trees = [cKDTree(m.vertices) for m in meshes]
+        for f in self.active:
+            cost = self.frame_cost(z, f, tau)
+            lin = cost.linearise([_state(states[f][n]) for n in self.names], jacobian=jacobian)
+            total += lin.cost / nf
+            for k, v in lin.terms.items():
+                terms[k] = terms.get(k, 0.0) + v / nf
+            if jacobian:
+                jz = self._shape_jacobian(lin, cost, jv, trees, meshes, collision)
+                blocks.append((lin.residuals * s, jz * s, lin.jacobian * s if pose_jacobian else None))
+        prior = self.o.prior_weight * float(z @ z)
+        terms["prior"] = prior
+        return total + prior, terms, blocks
+
+    def _shape_jacobian(self, lin, cost: FrameCost, jv, trees, meshes, collision):
+        """dr/dz (rows of ``lin``) by the chain rule through the pose Jacobian's translation columns."""
+        jac = lin.jacobian
+        out = np.zeros((len(lin.residuals), self.n_shape))
+        k = cost.n_per_bone
+        row = 0
+        for (b, v), sample in lin.points.items():
+            n = len(sample.points_model)
+            if n == 0:
+                row += 1
+                continue
+            g = jac[row:row + n, b * k + 3:b * k + 6]  # dr / dX_world of the point
+            rot = lin.states[b].pose.rotation
+            _, vid = trees[b].query(sample.points_model)
+            gm = g @ rot  # dr / dX_model
+            out[row:row + n, self.offsets[b]:self.offsets[b + 1]] = np.einsum("ij,ijk->ik", gm, jv[b][vid])
+            row += n
+        if cost.collision is not None:
+            for src in range(2):
+                mesh = meshes[src]
+                stride = max(1, int(math.ceil(mesh.n_vertices / 1500)))
+                ids = np.arange(0, mesh.n_vertices, stride)
+                rows = slice(row, row + len(ids))
+                g = jac[rows, src * k + 3:src * k + 6]
+                gm = g @ lin.states[src].pose.rotation
+                out[rows, self.offsets[src]:self.offsets[src + 1]] = np.einsum("ij,ijk->ik", gm, jv[src][ids])
+                row += len(ids)
+        if row != len(lin.residuals):  # the FrameCost residual layout changed: refuse to guess
+            raise RuntimeError(f"shape Jacobian: {row} rows mapped for {len(lin.residuals)} residuals")
+        return out
+
+
+# ---------------------------------------------------------------------------------------------
+# The driver
+# ---------------------------------------------------------------------------------------------
+class _Driver:
+    def __init__(self, models, views, frames, options, names, callback, cancel):
+        self.seq = _SequenceCost(models, views, frames, options, names)
+        self.o = options
+        self.names = names
+        self.frames = frames
+        self.callback = callback
+        self.cancel = cancel
+        self.iterations = 0
+        self.history: list = []
+        self.t0 = time.perf_counter()
+        self.timings = {"stage1": 0.0, "shape": 0.0, "joint": 0.0}
+        self.best = None  # (z, poses) of the best so far
+        self.rounds = 0
+        self.left_out: list = []
+
+    # -- bookkeeping ------------------------------------------------------------------------
+    def result(self, z, poses, cost, terms, converged=False, cancelled=False) -> ReconstructionResult:
+        meshes, _ = self.seq.meshes(z)
+        zs = self.seq.split(z)
+        self.timings["total"] = time.perf_counter() - self.t0
+        return ReconstructionResult(
+            list(self.names), {n: m for n, m in zip(self.names, meshes)},
+            {f: dict(poses[f]) for f in self.frames}, {n: zi.copy() for n, zi in zip(self.names, zs)},
+            {n: mdl.coefficients(zi) for n, mdl, zi in zip(self.names, self.seq.models, zs)},
+            float(cost), dict(terms), list(self.history), dict(self.timings), self.iterations, self.rounds,
+            converged, cancelled, list(self.frames), self.o.strategy)
+
+    def check(self, z, poses):
+        if self.cancel is not None and self.cancel.cancelled:
+            tau = float(self.o.truncations_px[-1])
+            try:
+                cost, terms, _ = self.seq.evaluate(z, poses, tau, jacobian=False)
+            except Exception:  # pragma: no cover - best effort for the partial result
+                cost, terms = float("nan"), {}
+            raise Cancelled("reconstruction cancelled", self.result(z, poses, cost, terms, cancelled=True))
+
+    def report(self, stage, z, poses, cost, terms):
+        self.iterations += 1
+        self.history.append({"stage": stage, "cost": float(cost), "terms": {k: float(v) for k, v in terms.items()},
+                             "seconds": time.perf_counter() - self.t0})
+        if self.callback is not None:
+            first = self.frames[0]
+            self.callback(Progress(self.iterations, {n: poses[first][n] for n in self.names}, float(cost),
+                                   dict(terms), {n: zi.copy() for n, zi in zip(self.names, self.seq.split(z))},
+                                   stage))
+
+    # -- stage 1 ----------------------------------------------------------------------------
+    def stage1(self, z, poses, first: bool, starts=None):
+        from .register import register_frame
+
+        t = time.perf_counter()
+        meshes, _ = self.seq.meshes(z)
+        named = dict(zip(self.names, meshes))
+        new = {f: dict(p) for f, p in poses.items()}
+        flags = {}
+        for i, f in enumerate(self.frames):
+            self.check(z, new)
+            views = self.seq.views[f]
+            opts = self.o.stage1_options(first, len(views))
+            if starts is not None and not first and self.o.refine_registration is None:
+                opts = replace(opts, starts=starts)
+            label = f"stage 1 frame {f} ({i + 1}/{len(self.frames)})"
+
+            def relay(p: Progress, _label=label):
+                self.iterations += 1
+                if self.callback is not None:
+                    self.callback(replace(p, iteration=self.iterations, stage=f"{_label} {p.stage}",
+                                          shape_params={n: zi.copy() for n, zi in zip(self.names, self.seq.split(z))}))
+
+            try:
+                res = register_frame(named, views, {n: new[f][n] for n in self.names}, options=opts,
+                                     callback=relay, cancel=self.cancel)
+            except Cancelled:
+                self.check(z, new)
+                raise
+            new[f] = {n: res.poses[n] for n in self.names}
+            if res.flags:
+                flags[f] = list(res.flags)
+        self.timings["stage1"] += time.perf_counter() - t
+        return new, flags
+
+    # -- outlier frames ---------------------------------------------------------------------
+    def screen(self, z, poses):
+        """Re-register frames whose cost is far above the median from their neighbours' poses (a
+        frame caught in another minimum), then leave the frames that stay bad out of the cost."""
+        from .register import register_frame
+
+        tau = float(self.o.truncations_px[-1])
+        costs = _frame_costs(self.seq, z, poses, tau)
+        med = float(np.median(list(costs.values())))
+        limit = max(self.o.outlier_factor * med, self.o.outlier_min_cost)
+        bad = [f for f in self.frames if costs[f] > limit]
+        good = [f for f in self.frames if costs[f] <= limit]
+        meshes, _ = self.seq.meshes(z)
+        named = dict(zip(self.names, meshes))
+        poses = {f: dict(p) for f, p in poses.items()}
+        for f in bad:
+            self.check(z, poses)
+            seeds = sorted(good, key=lambda g: abs(g - f))[:2]
+            opts = self.o.stage1_options(True, len(self.seq.views[f]))
+            for g in seeds:
+                t = time.perf_counter()
+                res = register_frame(named, self.seq.views[f], {n: poses[g][n] for n in self.names}, options=opts,
+                                     cancel=self.cancel)
+                self.timings["stage1"] += time.perf_counter() - t
+                c = self.seq.frame_cost(z, f, tau).linearise([_state(res.poses[n]) for n in self.names],
+                                                             jacobian=False).cost
+                if c < costs[f]:
+                    costs[f] = c
+                    poses[f] = {n: res.poses[n] for n in self.names}
+        self.seq.active = [f for f in self.frames if costs[f] <= limit] or list(self.frames)
+        self.left_out = [f for f in self.frames if f not in self.seq.active]
+        return poses
+
+    # -- LM over shape (and optionally poses) ---------------------------------------------------
+    def lm(self, z, poses, tau, *, with_poses: bool, label: str):
+        seq = self.seq
+        nb = len(self.names)
+        active = list(seq.active)
+        states = {f: [BoneState(poses[f][n]) for n in self.names] for f in active}
+        as_poses = (lambda st: {**poses, **{f: {n: s.pose for n, s in zip(self.names, st[f])} for f in active}})
+        w = self.o.prior_weight
+        cost, terms, blocks = seq.evaluate(z, as_poses(states), tau, jacobian=True, pose_jacobian=with_poses)
+        mu = 1e-3
+        converged = False
+        for it in range(int(self.o.max_iterations)):
+            self.check(z, as_poses(states))
+            # normal equations; poses eliminated by the Schur complement
+            ns = seq.n_shape
+            h = np.zeros((ns, ns))
+            g = w * z.copy()
+            h[np.diag_indices(ns)] += w
+            pose_terms = []
+            for r, jz, jp in blocks:
+                h += jz.T @ jz
+                g += jz.T @ r
+                if with_poses:
+                    a = jp.T @ jp
+                    bmat = jp.T @ jz
+                    gp = jp.T @ r
+                    pose_terms.append((a, bmat, gp))
+            improved = False
+            for _attempt in range(6):
+                hd = h + mu * np.diag(np.maximum(np.diag(h), 1e-9))
+                rhs = -g.copy()
+                factors = []
+                if with_poses:
+                    for a, bmat, gp in pose_terms:
+                        ad = a + mu * np.diag(np.maximum(np.diag(a), 1e-9)) + 1e-12 * np.eye(len(a))
+                        ainv_b = np.linalg.solve(ad, np.column_stack([bmat, gp]))
+                        hd -= bmat.T @ ainv_b[:, :-1]
+                        rhs += bmat.T @ ainv_b[:, -1]
+                        factors.append(ainv_b)
+                try:
+                    dz = np.linalg.solve(hd, rhs)
+                except np.linalg.LinAlgError:
+                    mu *= 10
+                    continue
+                big = float(np.max(np.abs(dz))) if len(dz) else 0.0
+                if big > self.o.max_step_sd:
+                    dz *= self.o.max_step_sd / big
+                z_new = z + dz
+                st_new = states
+                if with_poses:  # local pose steps are about the centroids of the meshes at z
+                    centres = [model_centre(m) for m in seq.meshes(z)[0]]
+                    st_new = {}
+                    for f, ainv_b in zip(active, factors):
+                        dp = _limit_pose_step(-(ainv_b[:, -1] + ainv_b[:, :-1] @ dz), nb)
+                        st_new[f] = [apply_step(s, dp[b * 6:(b + 1) * 6], c)
+                                     for b, (s, c) in enumerate(zip(states[f], centres))]
+                c_new, t_new, b_new = seq.evaluate(z_new, as_poses(st_new), tau, jacobian=True,
+                                                   pose_jacobian=with_poses)
+                if c_new < cost:
+                    rel = (cost - c_new) / max(cost, 1e-12)
+                    z, states, cost, terms, blocks = z_new, st_new, c_new, t_new, b_new
+                    mu = max(mu / 3.0, 1e-7)
+                    improved = True
+                    self.report(f"{label} trunc {tau:g}px it {it + 1}", z, as_poses(states), cost, terms)
+                    break
+                mu *= 4.0
+                self.check(z, as_poses(states))
+            if not improved or rel < self.o.tol:
+                converged = True
+                break
+        return z, as_poses(states), cost, terms, converged
+
+    def pattern(self, z, poses, tau, label: str):
+        """The paper's pattern search over the standardised coefficients, poses fixed."""
+        seq = self.seq
+        cost, terms, _ = seq.evaluate(z, poses, tau, jacobian=False)
+        step = np.full(seq.n_shape, float(self.o.pattern_step_sd))
+        polls = 0
+        while polls < int(self.o.max_iterations) * 4 and np.any(step >= self.o.pattern_min_step_sd):
+            self.check(z, poses)
+            best = None
+            for j in range(seq.n_shape):
+                if step[j] < self.o.pattern_min_step_sd:
+                    continue
+                for sgn in (1.0, -1.0):
+                    trial = z.copy()
+                    trial[j] += sgn * step[j]
+                    c, t, _ = seq.evaluate(trial, poses, tau, jacobian=False)
+                    if c < cost and (best is None or c < best[0]):
+                        best = (c, t, trial, j)
+            polls += 1
+            if best is None:
+                step *= 0.5
+                continue
+            cost, terms, z, j = best
+            step[j] *= 2.0
+            self.report(f"{label} trunc {tau:g}px poll {polls}", z, poses, cost, terms)
+        return z, poses, cost, terms, True
+
+
+def _frame_costs(seq: "_SequenceCost", z, poses, tau) -> dict:
+    out = {}
+    for f in seq.frames:
+        lin = seq.frame_cost(z, f, tau).linearise([_state(poses[f][n]) for n in seq.names], jacobian=False)
+        out[f] = lin.cost
+    return out
+
+
+def _state(p) -> BoneState:
+    return p if isinstance(p, BoneState) else BoneState(p)
+
+
+def _limit_pose_step(dp, nb, max_rad=0.1, max_mm=40.0):
+    dp = np.asarray(dp, float).copy()
+    for b in range(nb):
+        r = dp[b * 6:b * 6 + 3]
+        t = dp[b * 6 + 3:b * 6 + 6]
+        nr, nt = np.linalg.norm(r), np.linalg.norm(t)
+        s = min(1.0, max_rad / nr if nr > 0 else 1.0, max_mm / nt if nt > 0 else 1.0)
+        dp[b * 6:b * 6 + 6] *= s
+    return dp
+
+
+def reconstruct_sequence(models: Mapping, views: Mapping, init_poses: Mapping, *,
+                         options: ReconstructionOptions | None = None, frames=None,
+                         callback: ProgressCallback | None = None, cancel: CancelToken | None = None,
+                         z0: Mapping | None = None, stage1: bool = True) -> ReconstructionResult:
+    """Reconstruct the shape of one or two bones and their pose in every frame (see the module notes).
+
+    models : ``{bone: ShapeModel}`` (one or two bones; model frames).
+    views : ``{frame: [FrameEvidence, ...]}`` one per camera, the same cameras in every frame.
+    init_poses : ``{frame: {bone: Pose}}`` model -> camera 1, for every frame used.
+    frames : the frames to use (default: every frame of ``init_poses``).
+    z0 : optional starting standardised coefficients per bone (default the mean, 0).
+    stage1 : run the first stage-1 pass (False: the initial poses are already registered with
+        the starting shape).
+    """
+    options = options or ReconstructionOptions()
+    names = list(models)
+    if not 1 <= len(names) <= 2:
+        raise ValueError(f"reconstruct one or two bones, got {len(names)}")
+    frames = sorted(int(f) for f in (init_poses if frames is None else frames))
+    if not frames:
+        raise ValueError("no frames to reconstruct from (no accepted poses)")
+    for f in frames:
+        if f not in views:
+            raise ValueError(f"frame {f}: no image evidence")
+        if f not in init_poses or any(n not in init_poses[f] for n in names):
+            raise ValueError(f"frame {f}: no initial pose for every bone ({', '.join(names)})")
+        if not 1 <= len(views[f]) <= 2:
+            raise ValueError(f"frame {f}: one or two views expected, got {len(views[f])}")
+    poses = {f: {n: (p if isinstance(p, Pose) else Pose(np.asarray(p, float)))
+                 for n, p in init_poses[f].items() if n in names} for f in frames}
+    drv = _Driver([models[n] for n in names], views, frames, options, names, callback, cancel)
+    z = np.concatenate([np.asarray((z0 or {}).get(n, np.zeros(models[n].n_params)), float) for n in names])
+    flags = {}
+    if stage1:
+        poses, flags = drv.stage1(z, poses, first=True)
+    poses = drv.screen(z, poses)
+    taus = [float(t) for t in options.truncations_px]
+    cost, terms, _ = drv.seq.evaluate(z, poses, taus[-1], jacobian=False)
+    drv.report("stage 1 (mean shape)", z, poses, cost, terms)
+    converged = False
+    previous = cost
+    for rnd in range(int(options.rounds)):
+        drv.rounds = rnd + 1
+        t = time.perf_counter()
+        if options.strategy == "joint":
+            if rnd > 0:  # re-register every frame with the new shape (escapes per-frame local minima)
+                poses, flags = drv.stage1(z, poses, first=False)
+                poses = drv.screen(z, poses)
+            for tau in taus:
+                z, poses, cost, terms, conv = drv.lm(z, poses, tau, with_poses=True, label=f"joint round {rnd + 1}")
+            drv.timings["joint"] += time.perf_counter() - t
+        else:
+            for tau in taus:
+                if options.shape_optimiser == "gn":
+                    z, poses, cost, terms, conv = drv.lm(z, poses, tau, with_poses=False,
+                                                         label=f"stage 2 round {rnd + 1}")
+                else:
+                    z, poses, cost, terms, conv = drv.pattern(z, poses, tau, label=f"stage 2 round {rnd + 1}")
+            drv.timings["shape"] += time.perf_counter() - t
+            poses, flags = drv.stage1(z, poses, first=False)
+            cost, terms, _ = drv.seq.evaluate(z, poses, taus[-1], jacobian=False)
+            drv.report(f"stage 1 round {rnd + 1}", z, poses, cost, terms)
+        if previous - cost < options.tol * max(previous, 1e-12):
+            converged = True
+            break
+        previous = cost
+    res = drv.result(z, poses, cost, terms, converged=converged)
+    res.flags = flags
+    res.left_out = list(drv.left_out)
+    return res

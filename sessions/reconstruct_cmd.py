@@ -1,0 +1,456 @@
+"""``fluorokin reconstruct``: a patient's femur and tibia from a fluoroscopy sequence (shape + pose).
+
+::
+
+    fluorokin reconstruct STUDY --bones femur,tibia --method kpca|pca|lsd --out DIR
+        [--strategy joint|alternate] [--shape-optimiser gn|pattern] [--components K] [--sigma MM]
+        [--frames RANGES] [--accept-all] [--progress]
+
+STUDY is a session study (``study.sqlite``; only its ACCEPTED frames feed the
+reconstruction, each from its accepted pose) or a ``fluorokin synth`` folder. A synth folder
+is imported into ``DIR/study`` with the population-mean models; frame 0 is seeded from the
+truth moved by a fixed 2 mm / 2 deg (standing in for the analyst's seed), the sequence is
+tracked with the mean shape (:func:`recon.track.track_sequence`, which is stage 1's first
+pass) and every tracked frame is accepted (who: ``fluorokin reconstruct``). ``--accept-all``
+makes a session study's frames with a current (optimised or seed) pose count as accepted
+too.
+
+Methods: ``pca`` (linear PCA, ``--components`` modes, default 10) and ``kpca`` (Gaussian kernel
+PCA, ``--sigma`` mm, default 200, the best width measured on this population; pre-image by
+Algorithm 1) run :func:`recon.reconstruct.reconstruct_sequence` over all accepted frames;
+``lsd`` is Karade's template deformation (:func:`recon.laplacian.deform_to_contours`) of the
+mean to one biplane frame (the accepted frame with the most contour in view): the study's
+contours of that frame where drawn, else the registered mean's outline snapped to the image
+edges within 3 px. The shape models are trained on the population's documented training
+split; a synth folder's own subject is moved out of the training set.
+
+Outputs, all written into a temporary sibling of DIR and renamed into place at the end
+(an error leaves no DIR and nothing of an existing one is touched; an existing non-empty DIR
+is refused):
+
+* ``DIR/femur.ply``, ``DIR/tibia.ply``: the reconstructed bones in each bone's model frame
+  (the study's model frame), for pca/kpca in the SSM's vertex order.
+* ``DIR/poses.json`` (per frame and bone the 4x4 model -> camera 1 and the JT_EULER_312 values)
+  and ``DIR/poses.tra`` (Autoscoper: one line per frame, 16 values per bone in ``--bones``
+  order).
+* ``DIR/report.json`` and ``DIR/report.md``: settings, cost history, timings, frames used
+  and left out, and, when the truth is known (synth), per bone the surface RMS (eq. 19,
+  after rigid superimposition of the corresponding vertices), point-to-surface statistics
+  and the mean shape's RMS for comparison.
+
+The meshes are also stored in the session study (``Study.add_shape_result`` with the mesh),
+so the viewer can show them.
+
+Bad input (exit 2, nothing written): no accepted frames, a bone outside the field of view in
+most accepted frames, a study model whose vertex count does not match the shape model.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["add_reconstruct_parser", "cmd_reconstruct", "run_reconstruct", "METHODS", "shape_models_for"]
+
+METHODS = ("kpca", "pca", "lsd")
+WHO = "fluorokin reconstruct"
+#: Seed offset of a synth folder's frame 0 (mm, deg): the analyst's seed stand-in.
+SEED_OFFSET = (2.0, 2.0)
+
+
+def add_reconstruct_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "reconstruct", help="reconstruct femur and tibia shape and per-frame poses from a fluoroscopy sequence",
+        description="Two-stage shape + pose reconstruction (KPCA paper §2.2) from the accepted frames of a study, "
+                    "or Karade's template deformation (lsd) to one biplane frame.")
+    p.add_argument("study", help="a study folder (study.sqlite) or a `fluorokin synth` folder")
+    p.add_argument("--bones", default="femur,tibia", help="comma-separated bones (default: %(default)s)")
+    p.add_argument("--method", choices=METHODS, default="pca", help="shape method (default: %(default)s)")
+    p.add_argument("--out", required=True, help="output folder (must not exist or be empty)")
+    p.add_argument("--strategy", choices=("joint", "alternate"), default="joint",
+                   help="joint shape + pose LM after stage 1 (default), or the paper's alternation")
+    p.add_argument("--shape-optimiser", choices=("gn", "pattern"), default="gn",
+                   help="stage 2 of --strategy alternate: Gauss-Newton/LM or the paper's pattern search")
+    p.add_argument("--components", type=int, default=10, help="shape components per bone (default 10)")
+    p.add_argument("--sigma", type=float, default=200.0, help="kpca kernel width, mm (default 200)")
+    p.add_argument("--frames", help="frame ranges to use, e.g. 0-59 (default: every accepted frame)")
+    p.add_argument("--accept-all", action="store_true",
+                   help="session study: frames with a current pose count as accepted")
+    p.add_argument("--progress", action="store_true", help="print progress on stderr")
+    p.set_defaults(func=cmd_reconstruct)
+
+
+def cmd_reconstruct(args) -> int:
+    bones = [b.strip() for b in str(args.bones).split(",") if b.strip()]
+    report = run_reconstruct(args.study, args.out, bones=bones, method=args.method, strategy=args.strategy,
+                             shape_optimiser=args.shape_optimiser, components=args.components, sigma_mm=args.sigma,
+                             frames=args.frames, accept_all=args.accept_all,
+                             progress=_stderr_progress if args.progress else None)
+    parts = []
+    for b in bones:
+        ev = report["bones"][b].get("evaluation")
+        parts.append(f"{b}" + (f" RMS {ev['rms_mm']:.2f} mm (mean shape {ev['mean_shape_rms_mm']:.2f})" if ev else ""))
+    print(f"wrote {args.out}: {report['method']} reconstruction of {', '.join(parts)} from {len(report['frames'])} "
+          f"frame(s) in {report['timings_s']['total']:.1f} s")
+    return 0
+
+
+def _stderr_progress(p) -> None:
+    if not p.stage.startswith("stage 1 frame") or p.iteration % 20 == 0:
+        print(f"  {p.iteration:5d}  {p.stage[:60]:60s}  cost {p.cost:.5g}", file=sys.stderr)
+
+
+# ---------------------------------------------------------------------------------------------
+# Inputs
+# ---------------------------------------------------------------------------------------------
+def _check_out(out: Path) -> None:
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise ValueError(f"--out {out}: already exists and is not empty (nothing was overwritten; choose a new folder)")
+
+
+def shape_models_for(populations: dict, bones, method: str, model_meshes: dict, *, components: int = 10,
+                     sigma_mm: float = 200.0, exclude_subject=None) -> tuple[dict, dict]:
+    """``({bone: recon.reconstruct.ShapeModel}, info)`` trained on the documented split (a synthetic
+    subject moved out of training), placed in each bone's model frame (the study's model)."""
+    from recon.kpca import KernelPCA
+    from recon.reconstruct import kpca_shape_model, model_frame_transform, pca_shape_model
+    from recon.shape_data import HeldOutSplit, held_out_split, training_set
+    from recon.ssm import PCAModel
+
+    models, info = {}, {}
+    for b in bones:
+        pop = populations[b]
+        split = held_out_split(pop.n_subjects, exclude=pop.outlier_subjects)
+        if exclude_subject is not None and int(exclude_subject) in split.train:
+            s = int(exclude_subject)
+            split = HeldOutSplit(split.n_subjects, tuple(i for i in split.train if i != s),
+                                 tuple(sorted(split.test + (s,))), split.excluded, split.seed)
+        ts = training_set(pop, split)
+        mesh = model_meshes[b]
+        if mesh.n_vertices != ts.n_vertices:
+            raise ValueError(f"{b}: the study's model has {mesh.n_vertices} vertices but the {b} shape model has "
+                             f"{ts.n_vertices}; reconstruct needs the model to be the SSM mesh (ssm:{b}) in its vertex order")
+        k = int(components)
+        if method == "kpca":
+            kp = KernelPCA.fit(ts.shapes, sigma_mm=float(sigma_mm), n_components=k)
+            t = model_frame_transform(kp.mean_shape(), mesh.vertices)
+            models[b] = kpca_shape_model(kp, mesh.faces, to_model=t, name=b)
+        else:
+            pca = PCAModel.fit(ts.shapes, n_components=k)
+            t = model_frame_transform(pca.mean, mesh.vertices)
+            models[b] = pca_shape_model(pca, mesh.faces, to_model=t, name=b)
+        info[b] = {"training_subjects": len(split.train), "held_out": list(split.test), "components": k,
+                   "population_to_model": t.tolist()}
+    return models, info
+
+
+def _open_study(src: Path, staging: Path):
+    """``(study, truth or None, imported)``."""
+    from .imports import create_study_from_folder
+    from .store import DB_NAME, Study
+
+    if (src / DB_NAME).is_file():
+        return Study.open(src, user=WHO), None, False
+    if (src / "truth.json").is_file():
+        study = create_study_from_folder(src, staging / "study", user=WHO, models="mean")
+        return study, json.loads((src / "truth.json").read_text()), True
+    if not src.exists():
+        raise ValueError(f"{src}: no such study")
+    raise ValueError(f"{src}: not a study (no study.sqlite) and not a `fluorokin synth` folder (no truth.json)")
+
+
+def _evidence(study, frames) -> dict:
+    from recon.camera import rebase_to_first_camera
+    from recon.costs import frame_evidence
+
+    names = study.camera_names()
+    out = {}
+    for f in frames:
+        pairs = [study.read_frame_undistorted(c, f) for c in names]
+        cams = rebase_to_first_camera([cam for _, cam in pairs]) if len(pairs) > 1 else [pairs[0][1]]
+        out[f] = [frame_evidence(img, cam) for (img, _), cam in zip(pairs, cams)]
+    return out
+
+
+def _seed_and_track(study, truth, bones, meshes, progress, cancel):
+    """A synth folder: frame 0 seeded from the truth (moved by SEED_OFFSET), tracked, all accepted."""
+    from recon.pose import Pose
+    from recon.reconstruct import ReconstructionOptions
+    from recon.track import track_sequence
+    from scipy.spatial.transform import Rotation
+
+    frames = list(range(study.n_frames))
+    views = _evidence(study, frames)
+    mm, deg = SEED_OFFSET
+    offset = np.eye(4)
+    offset[:3, :3] = Rotation.from_rotvec(np.radians(deg) * np.array([1.0, 1.0, 1.0]) / math.sqrt(3)).as_matrix()
+    offset[:3, 3] = mm * np.array([1.0, -1.0, 1.0]) / math.sqrt(3)
+    init = {}
+    for b in bones:
+        ref = study.pose(0, b, "reference")
+        if ref is None:
+            raise ValueError(f"{study.folder}: no truth pose of {b} in frame 0 to seed the tracking")
+        m = ref.pose.matrix
+        c = meshes[b].vertices.mean(axis=0)
+        to_c, back = np.eye(4), np.eye(4)
+        to_c[:3, 3], back[:3, 3] = -c, c  # rotate the seed about the bone's centroid
+        init[b] = Pose(m @ back @ offset @ to_c)
+    opts = ReconstructionOptions().stage1_options(True, len(views[0]))
+    tracked = track_sequence(meshes, lambda f: views[f], frames, init, options=opts, predict="velocity",
+                             callback=progress, cancel=cancel)
+    for b in bones:
+        study.save_poses(b, {f: r.poses[b] for f, r in tracked.items()}, "optimised",
+                         source="fluorokin reconstruct tracking (mean shape)", who=WHO)
+        study.accept(list(tracked), b, who=WHO)
+    return views
+
+
+def _accepted(study, bones, frames_text, accept_all: bool) -> dict:
+    from .store import parse_frame_ranges
+
+    sets = []
+    for b in bones:
+        acc = set(study.accepted_frames(b))
+        if accept_all:
+            acc |= {f for f in range(study.n_frames) if study.pose(f, b) is not None}
+        sets.append(acc)
+    frames = sorted(set.intersection(*sets)) if sets else []
+    if frames_text:
+        wanted = set(parse_frame_ranges(frames_text, study.n_frames))
+        frames = [f for f in frames if f in wanted]
+    if not frames:
+        raise ValueError(f"{study.folder}: no accepted frames for {' and '.join(bones)}"
+                         + (f" in --frames {frames_text}" if frames_text else "")
+                         + " (accept frames with `fluorokin session accept`, or pass --accept-all)")
+    init = {}
+    for f in frames:
+        init[f] = {}
+        for b in bones:
+            rec = study.pose(f, b)
+            if rec is None:
+                raise ValueError(f"{study.folder}: frame {f} is accepted for {b} but has no pose")
+            init[f][b] = rec.pose
+    return init
+
+
+def _field_of_view(models, views, init, bones) -> list:
+    """Frames where every bone is in view; a bone out of view in most frames is an error."""
+    from recon.costs import BoneState, visible_fraction
+
+    out_of_view = {b: [] for b in bones}
+    for f, poses in init.items():
+        for b in bones:
+            seen = max(visible_fraction(models[b].template, BoneState(poses[b]), ev.camera) for ev in views[f])
+            if seen < 0.1:
+                out_of_view[b].append(f)
+    for b, bad in out_of_view.items():
+        if len(bad) > len(init) / 2:
+            raise ValueError(f"{b} is outside the field of view in {len(bad)} of {len(init)} accepted frames "
+                             f"(frames {bad[:10]}{' ...' if len(bad) > 10 else ''}): check the accepted poses and the "
+                             "calibration")
+    return sorted(f for f in init if not any(f in out_of_view[b] for b in bones))
+
+
+# ---------------------------------------------------------------------------------------------
+# lsd: Karade's template deformation to one biplane frame
+# ---------------------------------------------------------------------------------------------
+def _snapped_outline(mesh_world, ev, max_px: float = 3.0) -> list:
+    """The registered template's outline polylines with each point moved to the nearest image edge
+    (sub-pixel) within ``max_px``; points without an edge split the polyline."""
+    from recon.laplacian import outline_polylines
+
+    out = []
+    h, w = ev.shape
+    for line in outline_polylines(mesh_world, ev.camera):
+        ij = np.rint(line).astype(int)
+        ok = (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < w) & (ij[:, 1] < h)
+        ij = np.clip(ij, 0, [w - 1, h - 1])
+        near = ok & (ev.distance_px[ij[:, 1], ij[:, 0]] <= max_px)
+        rc = ev.nearest[ij[:, 1], ij[:, 0]]
+        k = ev.edge_index[rc[:, 0], rc[:, 1]]
+        near &= k >= 0
+        snapped = np.where(near[:, None], ev.edge_subpixel_px[np.maximum(k, 0)], line)
+        breaks = np.flatnonzero(np.diff(near.astype(np.int8)) != 0) + 1
+        for piece, good in zip(np.split(snapped, breaks), np.split(near, breaks)):
+            if good[0] and len(piece) >= 5:
+                out.append(piece)
+    return out
+
+
+def _lsd(study, bones, templates, views, init):
+    from recon.laplacian import deform_to_contours
+    from recon.costs import BoneState, visible_fraction
+
+    if len(study.camera_names()) != 2:
+        raise ValueError(f"{study.folder}: --method lsd needs a biplane study (Karade's biplane contours); it has "
+                         f"{len(study.camera_names())} camera(s)")
+    meshes, poses, used = {}, {}, {}
+    for b in bones:
+        frame = max(init, key=lambda f: min(visible_fraction(templates[b], BoneState(init[f][b]), ev.camera)
+                                            for ev in views[f]))
+        pose = init[frame][b]
+        world = templates[b].with_vertices(pose.apply(templates[b].vertices))
+        contours = []
+        for cam_name, ev in zip(study.camera_names(), views[frame]):
+            drawn = study.contour(frame, cam_name, b)
+            lines = [np.asarray(x, float) for x in drawn] if drawn else _snapped_outline(world, ev)
+            if not lines:
+                raise ValueError(f"frame {frame} {cam_name}: no contour of {b} (draw one in the viewer)")
+            contours.append(lines)
+        res = deform_to_contours(world, [ev.camera for ev in views[frame]], contours, correspondence="closest")
+        inv = np.linalg.inv(pose.matrix)
+        meshes[b] = templates[b].with_vertices(res.mesh.vertices @ inv[:3, :3].T + inv[:3, 3])
+        used[b] = frame
+    for f in init:
+        poses[f] = dict(init[f])
+    return meshes, poses, used
+
+
+# ---------------------------------------------------------------------------------------------
+# The command
+# ---------------------------------------------------------------------------------------------
+def _evaluation(rec_vertices, true_mesh, mean_vertices) -> dict:
+    from recon.shape_data import apply_transform, similarity_transform, surface_rms
+    from recon.shape_metrics import p2s_stats
+
+    t = true_mesh.vertices
+    if len(rec_vertices) != len(t):
+        return {"note": f"true mesh has {len(t)} vertices, the reconstruction {len(rec_vertices)}"}
+    m = similarity_transform(rec_vertices, t)
+    aligned = apply_transform(m, rec_vertices)
+    mm = similarity_transform(mean_vertices, t)
+    p2s = p2s_stats(aligned, t, true_mesh.faces)
+    return {"rms_mm": surface_rms(aligned, t), "mean_shape_rms_mm": surface_rms(apply_transform(mm, mean_vertices), t),
+            "p2s_mm": {k: float(v) for k, v in p2s.items() if np.isscalar(v)},
+            "note": "eq. 19 over corresponding vertices after rigid superimposition (size kept)"}
+
+
+def run_reconstruct(study_path, out, *, bones=("femur", "tibia"), method: str = "pca", strategy: str = "joint",
+                    shape_optimiser: str = "gn", components: int = 10, sigma_mm: float = 200.0, frames=None,
+                    accept_all: bool = False, progress=None, cancel=None, populations=None, options=None) -> dict:
+    """Run the command; returns the report (also written to ``out/report.json``)."""
+    from recon.reconstruct import ReconstructionOptions, reconstruct_sequence
+
+    from .models import load_mesh, save_mesh
+    from .pose_files import write_tra
+
+    t_start = time.perf_counter()
+    bones = list(bones)
+    if method not in METHODS:
+        raise ValueError(f"--method must be one of {', '.join(METHODS)}, got {method!r}")
+    if not bones or len(bones) > 2 or len(set(bones)) != len(bones):
+        raise ValueError(f"--bones: one or two different bones, got {','.join(bones) or 'none'}")
+    src, out = Path(study_path), Path(out)
+    _check_out(out)
+    staging = out.parent / f".{out.name}.tmp-{uuid.uuid4().hex[:8]}"
+    staging.mkdir(parents=True)
+    study = None
+    try:
+        study, truth, imported = _open_study(src, staging)
+        for b in bones:
+            if b not in study.bones():
+                raise ValueError(f"{src}: no model for bone {b!r} (bones: {', '.join(study.bones())})")
+        model_meshes = {b: study.load_model_mesh(b) for b in bones}
+        if populations is None:
+            from .population import load_population
+
+            populations = load_population(bones=tuple(bones), side=study.side)
+        subject = truth.get("subject") if truth else None
+        models, model_info = shape_models_for(
+            populations, bones, "pca" if method == "lsd" else method, model_meshes, components=components,
+            sigma_mm=sigma_mm, exclude_subject=subject if isinstance(subject, int) else None)
+        templates = {b: models[b].template for b in bones}
+        t_track = time.perf_counter()
+        views = None
+        if imported:
+            views = _seed_and_track(study, truth, bones, templates, progress, cancel)
+        t_track = time.perf_counter() - t_track
+        init = _accepted(study, bones, frames, accept_all)
+        if views is None:
+            views = _evidence(study, sorted(init))
+        used = _field_of_view(models, views, init, bones)
+        init = {f: init[f] for f in used}
+        opts = options or ReconstructionOptions(strategy=strategy, shape_optimiser=shape_optimiser)
+        left_out, history, timings = [], [], {}
+        if method == "lsd":
+            meshes, poses, lsd_frames = _lsd(study, bones, templates, views, init)
+            z = {}
+            timings = {"lsd": time.perf_counter() - t_start}
+        else:
+            res = reconstruct_sequence(models, views, init, options=opts, callback=progress, cancel=cancel,
+                                       stage1=not imported)
+            meshes, poses, z = res.meshes, res.poses, res.z
+            left_out, history, timings = res.left_out, res.history, res.timings
+            lsd_frames = None
+        timings = {**timings, "tracking": t_track}
+
+        # -- outputs into the staging folder --------------------------------------------------
+        report = {"study": str(src), "method": method, "bones": {}, "frames": sorted(poses),
+                  "frames_left_out": left_out, "views": len(study.camera_names()),
+                  "strategy": strategy if method != "lsd" else None,
+                  "imported_synthetic": bool(imported), "history": history}
+        for b in bones:
+            save_mesh(staging / f"{b}.ply", meshes[b])
+            entry = {"file": f"{b}.ply", "n_vertices": int(meshes[b].n_vertices), "model": model_info[b]}
+            if b in z:
+                entry["z"] = [float(v) for v in z[b]]
+                entry["coefficients"] = [float(v) for v in models[b].coefficients(z[b])]
+            if lsd_frames:
+                entry["lsd_frame"] = int(lsd_frames[b])
+            if truth is not None:
+                tm = staging / "study" / "evaluation" / f"{b}_true.ply"
+                if tm.is_file():
+                    entry["evaluation"] = _evaluation(meshes[b].vertices, load_mesh(tm), templates[b].vertices)
+            report["bones"][b] = entry
+        pose_json = {}
+        for f in sorted(poses):
+            pose_json[str(f)] = {b: {"matrix": poses[f][b].matrix.tolist(),
+                                     "pose_jt_euler312": [float(v) for v in poses[f][b].as_jt_euler312()]}
+                                 for b in bones}
+        (staging / "poses.json").write_text(json.dumps(
+            {"convention": "model -> camera 1 (4x4, mm); JT_EULER_312 x,y,z (mm), z_rot,x_rot,y_rot (deg)",
+             "bones": bones, "frames": pose_json}, indent=1))
+        n = study.n_frames
+        write_tra(staging / "poses.tra", [[poses[f][b] if f in poses else None for b in bones] for f in range(n)])
+        # -- the study keeps the meshes (a session study: only now that everything worked) ----
+        for b in bones:
+            params = [] if b not in z else models[b].coefficients(z[b])
+            study.add_shape_result(b, method, params, mesh=meshes[b], frames=sorted(poses), who=WHO,
+                                   settings={"strategy": strategy, "components": components,
+                                             "sigma_mm": sigma_mm if method == "kpca" else None})
+        report["timings_s"] = {**{k: float(v) for k, v in timings.items()}, "total": time.perf_counter() - t_start}
+        (staging / "report.json").write_text(json.dumps(report, indent=1))
+        (staging / "report.md").write_text(_markdown(report))
+        study.close()
+        study = None
+        if out.exists():
+            out.rmdir()  # empty (checked above)
+        os.replace(staging, out)
+        return report
+    finally:
+        if study is not None:
+            study.close()
+        if staging.exists():
+            shutil.rmtree(staging, ignore_errors=True)
+
+
+def _markdown(report: dict) -> str:
+    lines = [f"# fluorokin reconstruct: {report['method']}", "",
+             f"study `{report['study']}`, {report['views']} view(s), {len(report['frames'])} frame(s)"
+             + (f", left out {report['frames_left_out']}" if report["frames_left_out"] else ""), "",
+             "| bone | vertices | RMS mm (eq. 19) | mean shape RMS mm | p2s mean mm |", "|---|---|---|---|---|"]
+    for b, e in report["bones"].items():
+        ev = e.get("evaluation") or {}
+        f = (lambda v: f"{v:.2f}" if isinstance(v, (int, float)) else "-")
+        lines.append(f"| {b} | {e['n_vertices']} | {f(ev.get('rms_mm'))} | {f(ev.get('mean_shape_rms_mm'))} | "
+                     f"{f((ev.get('p2s_mm') or {}).get('mean'))} |")
+    lines += ["", "timings (s): " + ", ".join(f"{k} {v:.1f}" for k, v in report["timings_s"].items()), ""]
+    return "\n".join(lines)
