@@ -33,11 +33,23 @@ Optimisers (``options.method``)
     halve all steps; stop when every step is below its tolerance. The pattern is the
     eigenbasis of the local Gauss-Newton Hessian (one Jacobian per stage), so that the
     poorly determined depth and out-of-plane directions get steps of their own size.
+``"cubic"``
+    Fregly's univariate cubic-fit search (:func:`recon.search.cubic_fit_search`: seven
+    samples per direction, recentred on the lowest, a least-squares cubic whose adjusted R^2
+    and standard error ``s`` steer the spacing, the analytic minimum) on the cost in px^2
+    (``tau^2 * cost``, so that ``cubic_noise_px2`` plays the role of Fregly's ``s < 1`` px).
+    Directions (``cubic_directions``): ``"hessian"`` (default) -- the eigenvectors of the
+    local Gauss-Newton Hessian, most sensitive first (Fregly's sensitivity ordering applied
+    to directions), recomputed for up to ``cubic_passes`` passes per stage; ``"pose"`` --
+    Fregly's own pose parameters, in-plane rotation and translations first, then the
+    out-of-plane rotations and depth (then scale). Measured on the synthetic block of
+    tests/test_register.py (single plane, 10 starts within +/-3 mm, +/-20 mm depth, +/-4
+    deg): "pose" stalls in the coupled out-of-plane valley (0.6 deg, 1 mm off after the
+    schedule) while "hessian" ends at 0.05 px / 0.10 deg median (LM: 0.03 px / 0.07 deg),
+    at ~3000 cost evaluations per start instead of LM's ~45. No separate in-plane stage.
 ``"auto"``
     ``"lm"``; when LM did not converge, a pattern search is run from its result and the
     lower cost kept.
-
-Fregly's univariate cubic-fit search is not implemented yet.
 
 Starts (``options.starts``)
 ---------------------------
@@ -102,7 +114,7 @@ __all__ = [
     "perturbed_states", "tilted_states", "grid64_states", "METHODS",
 ]
 
-METHODS = ("auto", "lm", "pattern")
+METHODS = ("auto", "lm", "cubic", "pattern")
 _LOCAL_DOFS = ("rx_deg", "ry_deg", "rz_deg", "x_mm", "y_mm", "z_mm")
 _JT_DOFS = ("x_mm", "y_mm", "z_mm", "z_rot_deg", "x_rot_deg", "y_rot_deg")
 
@@ -111,7 +123,7 @@ _JT_DOFS = ("x_mm", "y_mm", "z_mm", "z_rot_deg", "x_rot_deg", "y_rot_deg")
 class RegistrationOptions:
     """Settings of :func:`register_frame` (defaults measured on the real Kneel_1 frames).
 
-    method : "auto", "lm" or "pattern" (see the module notes).
+    method : "auto", "lm", "cubic" or "pattern" (see the module notes).
     truncations_px : the coarse-to-fine truncation schedule; ``None``: (20, 10, 5) px for one
         view, (60, 20, 10, 5) for two (a depth error of camera 1 is an in-plane offset of
         tens of pixels in camera 2).
@@ -127,7 +139,8 @@ class RegistrationOptions:
         (decided per view from the edges at the initial pose, see
         :func:`recon.costs.edge_polarity`; unreliable when the start is tens of pixels off).
     fit_scale : also fit Zhang's isotropic scale factor per bone.
-    max_iterations : LM iterations per truncation stage (pattern search: polls per stage x 4).
+    max_iterations : LM iterations per truncation stage (pattern search: polls per stage x 4;
+        cubic-fit search: sweeps over the directions per pass = max_iterations // 4).
     starts : "auto", "single", "mirror", "grid64" or an int (see the module notes).
     refine_truncations_px : schedule for the extra starts (they begin near a minimum).
     mirror_max_deg : largest out-of-plane flip tried as a mirror start.
@@ -153,6 +166,13 @@ class RegistrationOptions:
     max_travel_mm : a step that takes a bone's centroid further than this from where the
         registration started is refused (guards against running away along the flat depth
         direction when the model has lost the edges).
+    cubic_directions : method "cubic": "hessian" (eigenvectors of the local Gauss-Newton
+        Hessian, most sensitive first) or "pose" (Fregly's pose parameters, in-plane first).
+    cubic_noise_px2, cubic_r2_min : method "cubic": the region thresholds on the standard
+        error ``s`` (px^2, of the cost times tau^2) and the adjusted R^2 (Fregly: 1 and 0.99).
+    cubic_passes : method "cubic", "hessian" directions: passes per truncation stage, each
+        with directions recomputed at the previous pass's result (stops early when a pass
+        gains less than the relative tolerance).
     """
 
     method: str = "auto"
@@ -185,6 +205,10 @@ class RegistrationOptions:
     max_travel_mm: float = 150.0
     depth_search_mm: float = 40.0
     depth_step_mm: float = 2.0
+    cubic_directions: str = "hessian"
+    cubic_noise_px2: float = 1.0
+    cubic_passes: int = 3
+    cubic_r2_min: float = 0.99
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -198,6 +222,8 @@ class RegistrationOptions:
             raise ValueError("the number of extra starts must be >= 0")
         if not self.spacing_px > 0:
             raise ValueError("the contour sample spacing must be positive")
+        if self.cubic_directions not in ("hessian", "pose"):
+            raise ValueError(f"unknown cubic_directions {self.cubic_directions!r} (hessian or pose)")
 
 
 @dataclass
@@ -566,6 +592,133 @@ def _pattern_stage(cost: FrameCost, states, run: _Run, options: RegistrationOpti
     return lin, False
 
 
+def _cubic_basis(cost: FrameCost, states, camera) -> tuple[np.ndarray, np.ndarray]:
+    """Fregly's six pose parameters per bone as columns of local-parameter steps, in-plane first.
+
+    Returns ``(basis, kind)``: columns ordered as every bone's in-plane DOFs
+    (rotation about camera 1's line of sight through the centroid [rad], the two centroid
+    translations across it [mm]), then every bone's out-of-plane DOFs (the two rotations
+    across the line of sight [rad], the translation along it [mm]), then the scales;
+    ``kind`` labels each column 0 in-plane rotation, 1 in-plane translation, 2 out-of-plane
+    rotation, 3 depth, 4 scale.
+    """
+    k = cost.n_per_bone
+    nb = len(states)
+    inplane, outplane, scale = [], [], []
+    for b, (state, c) in enumerate(zip(states, cost.centres)):
+        a = state.pose.apply(np.asarray(c, float)[None])[0] - camera.source_position_mm
+        a /= np.linalg.norm(a)
+        u1 = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+        u1 /= np.linalg.norm(u1)
+        u2 = np.cross(a, u1)
+
+        def col(rot=None, tr=None, sc=False):
+            v = np.zeros(cost.n_params)
+            if rot is not None:
+                v[b * k:b * k + 3] = rot
+            if tr is not None:
+                v[b * k + 3:b * k + 6] = tr
+            if sc:
+                v[b * k + 6] = 1.0
+            return v
+
+        inplane += [(col(rot=a), 0), (col(tr=u1), 1), (col(tr=u2), 1)]
+        outplane += [(col(rot=u1), 2), (col(rot=u2), 2), (col(tr=a), 3)]
+        if k == 7:
+            scale.append((col(sc=True), 4))
+    cols = inplane + outplane + scale
+    basis = np.stack([c for c, _ in cols], axis=1)
+    kind = np.array([t for _, t in cols])
+    assert basis.shape == (cost.n_params, cost.n_params) and nb * k == cost.n_params
+    return basis, kind
+
+
+#: Initial sample spacing of the cubic-fit search by DOF kind (see :func:`_cubic_basis`) at the
+#: 20 px truncation: in-plane rotation, in-plane translation, out-of-plane rotation, depth, scale.
+_CUBIC_STEPS = np.array([math.radians(1.0), 1.0, math.radians(2.0), 4.0, 0.01])
+#: Convergence tolerances by DOF kind at the final truncation (x5 at coarser ones).
+_CUBIC_TOLERANCES = np.array([math.radians(0.005), 0.005, math.radians(0.01), 0.02, 1e-4])
+
+
+def _cubic_stage(cost: FrameCost, states, run: _Run, options: RegistrationOptions, stage: str, *, final: bool):
+    """Fregly's univariate cubic-fit search (:func:`recon.search.cubic_fit_search`) at one
+    truncation. The objective is the cost in px^2 (``tau^2 * cost``: the mean squared truncated
+    edge distance for the edge term), so that the noise threshold ``options.cubic_noise_px2``
+    has pixel units like Fregly's ``s < 1`` (his cost was a mean edge distance in px).
+
+    Search directions (``options.cubic_directions``): ``"pose"`` -- Fregly's pose parameters
+    (:func:`_cubic_basis`: in-plane rotation and translations first, then the out-of-plane
+    rotations and depth, then scale); ``"hessian"`` -- the eigenvectors of the local
+    Gauss-Newton Hessian (:func:`_pattern_directions`, one Jacobian per stage), most sensitive
+    first: Fregly's sensitivity ordering applied to directions instead of single parameters,
+    which removes the coupling that makes a one-parameter-at-a-time search zig-zag.
+    """
+    tau = cost.truncation_px
+    scale = 1.0 if final else 5.0
+    s_max = float(options.cubic_noise_px2)
+    ftol = 1e-6 if final else 1e-4
+    lin = cost.linearise(states, jacobian=options.cubic_directions != "pose")
+    run.evaluations += 1
+    converged = False
+    for _pass in range(max(1, int(options.cubic_passes))):
+        before = lin.cost
+        lin, converged = _cubic_pass(cost, lin, run, options, stage, tau, scale, s_max, ftol)
+        if before - lin.cost <= ftol * lin.cost:
+            break
+    return lin, converged
+
+
+def _cubic_pass(cost: FrameCost, start: Linearisation, run: _Run, options, stage, tau, scale, s_max, ftol):
+    """One cubic-fit search from ``start`` along directions fixed at ``start``; returns the best
+    linearisation (with the Jacobian, for the next pass's directions) and the search's
+    convergence."""
+    from .search import cubic_fit_search
+
+    states = list(start.states)
+    seen: dict = {}
+
+    def objective(x):
+        run.check()
+        trial_states = cost.step(states, x)
+        if not run.admissible(trial_states):
+            return math.inf
+        lin = cost.linearise(trial_states, jacobian=False)
+        run.evaluations += 1
+        seen[x.tobytes()] = lin
+        return tau * tau * lin.cost
+
+    def report(_iteration, x, _value):
+        run.note(seen[x.tobytes()], stage)
+
+    if options.cubic_directions == "pose":
+        basis, kind = _cubic_basis(cost, states, cost.views[0].camera)
+        dirs = basis.T
+        tol = _CUBIC_TOLERANCES[kind] * scale
+        steps = np.maximum(_CUBIC_STEPS[kind] * max(tau / float(DEFAULT_TRUNCATIONS_PX[0]), 0.25), 4.0 * tol)
+        h_max = 16.0 * _CUBIC_STEPS[kind]
+        order = None
+    else:
+        dirs = _pattern_directions(start)  # rows; a unit step raises the quadratic model by 1
+        k = cost.n_per_bone
+        per_param = np.array([_CUBIC_TOLERANCES[0]] * 3 + [_CUBIC_TOLERANCES[1]] * 3 + [_CUBIC_TOLERANCES[4]] * (k - 6))
+        per_param = np.tile(per_param, len(states)) * scale
+        tol = np.min(per_param[None, :] / np.maximum(np.abs(dirs), 1e-300), axis=1)
+        # seven samples spanning a predicted rise of ~ s_max (the rule widens them)
+        steps = np.maximum(np.full(len(dirs), math.sqrt(s_max / 9.0) / tau), 4.0 * tol)
+        h_max = 64.0 * steps
+        order = list(range(len(dirs) - 1, -1, -1))  # eigh: ascending eigenvalues
+    seen[np.zeros(cost.n_params).tobytes()] = start
+    res = cubic_fit_search(objective, np.zeros(cost.n_params), steps, tolerances=tol, directions=dirs,
+                           dof_order=order, max_steps=h_max, s_max=s_max, r2_min=float(options.cubic_r2_min),
+                           ftol_rel=ftol, max_sweeps=max(1, options.max_iterations // 4), callback=report)
+    best = seen.get(res.x.tobytes())
+    if best is None:  # pragma: no cover - the best point is always an evaluated one
+        best = cost.linearise(cost.step(states, res.x), jacobian=False)
+    lin = cost.linearise(best.states)  # with the Jacobian: the next pass's directions
+    run.evaluations += 1
+    return lin, res.converged
+
+
 def _depth_search(cost: FrameCost, states, camera, run: _Run, options) -> list:
     """Biplane: slide each bone along camera 1's line of sight through its centroid (+/-
     ``depth_search_mm`` in ``depth_step_mm`` steps) and keep the lowest coarse cost. Camera 1
@@ -594,7 +747,7 @@ def _run_schedule(costs: dict, states, truncations, run: _Run, options, method: 
                   inplane_camera=None):
     converged = True
     lin = None
-    stage_fn = _lm_stage if method == "lm" else _pattern_stage
+    stage_fn = {"lm": _lm_stage, "pattern": _pattern_stage, "cubic": _cubic_stage}[method]
     if inplane_camera is not None and method == "lm":
         tau = float(truncations[0])
         basis = _inplane_basis(costs[tau], states, inplane_camera)
@@ -701,7 +854,7 @@ def register_frame(
     run = _Run(names, callback, cancel, centres)
     run.anchor = [s.pose.apply(c[None])[0] for s, c in zip(states0, centres)]
     run.max_travel_mm = float(options.max_travel_mm)
-    method = "lm" if options.method in ("lm", "auto") else "pattern"
+    method = "lm" if options.method == "auto" else options.method
     run.method = method
 
     records: list[StartRecord] = []

@@ -38,9 +38,10 @@ constant)
 * The thresholds are parameters: ``r2_min=0.99`` as in the paper; ``s_max`` (the paper's
   ``s < 1``) is in the objective's units -- Fregly's cost was a mean edge distance in pixels,
   so ``1`` means "noise below a pixel" only for an objective in pixels.
-* "The previous region was stored and used to avoid stepping over region 2": when the rule
-  reverses the direction of the previous change of spacing (grow after shrink or shrink
-  after grow), the change is the square root of the rule's factor (a bisection in log-step).
+* "The previous region was stored and used to avoid stepping over region 2": whenever the
+  rule reverses the direction of the previous change of spacing (grow after shrink or
+  shrink after grow), the exponent applied to the rule's factor halves (2, then sqrt 2,
+  then 2^(1/4) ...: a bisection in log-spacing between a region-1 and a region-3/4 spacing).
 * Convergence of one 1-D search: in region 2, the analytic minimum lies within
   ``tolerances[i]`` of the centre sample, or the spacing has shrunk below ``tolerances[i]``.
   Safeguards the paper does not need to state: the spacing stays within ``[tolerances[i]/4,
@@ -280,20 +281,22 @@ def fit_region(r2_adjusted: float, s: float, *, r2_min: float = 0.99, s_max: flo
     return 3 if good else 4
 
 
-def next_step(step: float, region: int, previous_region: int | None = None) -> float:
+def next_step(step: float, region: int, previous_region: int | None = None, *,
+              damping: float = 1.0) -> tuple[float, float]:
     """The next sample spacing after a fit in ``region`` (region 2: the fit did not converge).
 
-    Region 1 doubles, 2 and 3 halve, 4 quarters (Fregly's rule). When the change reverses
-    the previous one (the previous region grew the spacing and this one shrinks it, or the
-    other way round) it is the square root of the factor, so that the spacing does not jump
-    over region 2 back and forth.
+    Returns ``(new_step, new_damping)``. Region 1 doubles, 2 and 3 halve, 4 quarters
+    (Fregly's rule), each factor raised to the power ``damping``. When the change reverses
+    the previous one (``previous_region`` grew the spacing and this one shrinks it, or the
+    other way round) the damping halves first, so that the spacing closes in on region 2
+    instead of jumping over it back and forth (a bisection in log-spacing).
     """
     factor = REGION_FACTORS[int(region)]
     if previous_region is not None:
         before = REGION_FACTORS[int(previous_region)]
         if (before > 1.0) != (factor > 1.0):
-            factor = math.sqrt(factor)
-    return step * factor
+            damping *= 0.5
+    return step * factor ** damping, damping
 
 
 def _line_search(obj: _Objective, x: np.ndarray, fx: float, i: int, h: float, tol: float, h_max: float, *,
@@ -303,14 +306,24 @@ def _line_search(obj: _Objective, x: np.ndarray, fx: float, i: int, h: float, to
     e[i] = 1.0
     h_min = 0.25 * tol
     previous = None
+    damping = 1.0
     centre = x.copy()
     f_centre = fx
+    memo = {float(x[i]): fx}  # samples already taken on this line, by coordinate
+
+    def sample(k):
+        p = centre + k * h * e
+        key = float(p[i])
+        if key not in memo:
+            memo[key] = obj(p)
+        return memo[key]
+
     for _fit in range(max_fits):
         obj.check(cancel)
         # 1. seven samples about the centre; 2. recentre until the lowest is in the middle
         values = {0: f_centre}
         for k in (-3, -2, -1, 1, 2, 3):
-            values[k] = obj(centre + k * h * e)
+            values[k] = sample(k)
         shift = 0
         for _ in range(max_shifts):
             window = range(shift - 3, shift + 4)
@@ -322,7 +335,7 @@ def _line_search(obj: _Objective, x: np.ndarray, fx: float, i: int, h: float, to
                 if k not in values:
                     if obj.exhausted:
                         break
-                    values[k] = obj(centre + k * h * e)
+                    values[k] = sample(k)
             if obj.exhausted:
                 break
         ks = np.arange(shift - 3, shift + 4)
@@ -353,12 +366,15 @@ def _line_search(obj: _Objective, x: np.ndarray, fx: float, i: int, h: float, to
                 moved = 0.0
             if moved <= tol or h <= tol:
                 return centre, f_centre, h, True
-        elif region == 1 and h >= h_max:
-            return centre, f_centre, h, True  # flat at the noise level even at the widest spacing
+        elif region == 1 and (h >= h_max or previous == 2):
+            # flat at the noise level even at the widest spacing, or a finer spacing than a
+            # region-2 fit's is noise: that fit was as good as this cost allows
+            return centre, f_centre, h, True
         elif h <= h_min:
             return centre, f_centre, h, True  # as fine as the tolerance asks
         # 5. steer the spacing
-        h = float(np.clip(next_step(h, region, previous), h_min, h_max))
+        h, damping = next_step(h, region, previous, damping=damping)
+        h = float(np.clip(h, h_min, h_max))
         previous = region
     return centre, f_centre, h, False
 
@@ -370,6 +386,7 @@ def cubic_fit_search(
     *,
     tolerances,
     dof_order: Sequence[int] | None = None,
+    directions=None,
     max_steps=None,
     r2_min: float = 0.99,
     s_max: float = 1.0,
@@ -394,6 +411,10 @@ def cubic_fit_search(
         sequence has converged when no parameter moved by more than its tolerance in a sweep.
     dof_order : the order of the 1-D searches in a sweep (indices; a subset searches only
         those parameters), default ``0 .. n-1``. Fregly: in-plane DOFs first.
+    directions : optional (m, n) search directions (rows): the 1-D searches run along
+        ``x0 + sum_i t_i d_i`` over the coefficients ``t`` (``steps``, ``tolerances``,
+        ``max_steps`` and ``dof_order`` then refer to the m directions); default the
+        coordinate axes of ``x``. ``SearchResult.x`` is always in the space of ``x``.
     max_steps : the largest spacing per parameter, default 16 x ``steps``.
     r2_min, s_max : the region thresholds (paper: 0.99 and 1, the latter in the objective's
         units).
@@ -405,7 +426,31 @@ def cubic_fit_search(
 
     Returns a :class:`SearchResult` (``regions`` lists the region of every fit).
     """
-    x = np.array(x0, float).reshape(-1)
+    x_start = np.array(x0, float).reshape(-1)
+    if directions is not None:
+        dirs = np.asarray(directions, float).reshape(-1, len(x_start))
+
+        def along(t):
+            return f(x_start + dirs.T @ t)
+
+        along_cb = None
+        if callback is not None:
+            def along_cb(iteration, t, value):
+                callback(iteration, x_start + dirs.T @ t, value)
+
+        try:
+            res = cubic_fit_search(
+                along, np.zeros(len(dirs)), steps, tolerances=tolerances, dof_order=dof_order,
+                max_steps=max_steps, r2_min=r2_min, s_max=s_max, ftol_abs=ftol_abs, ftol_rel=ftol_rel,
+                max_sweeps=max_sweeps, max_shifts=max_shifts, max_fits=max_fits,
+                max_evaluations=max_evaluations, callback=along_cb, cancel=cancel)
+        except Cancelled as exc:
+            if isinstance(exc.partial, SearchResult):
+                exc.partial.x = x_start + dirs.T @ exc.partial.x
+            raise
+        res.x = x_start + dirs.T @ res.x
+        return res
+    x = x_start
     n = len(x)
     h = _vector(steps, n, "steps")
     tol = _vector(tolerances, n, "tolerances")

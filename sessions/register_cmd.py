@@ -49,8 +49,8 @@ def add_register_parser(subparsers) -> None:
                    help="initial pose x,y,z,zrot,xrot,yrot (mm, deg; JT_EULER_312, model -> camera 1), one per --model")
     p.add_argument("--out", required=True, help="RESULT.json to write")
     p.add_argument("--method", choices=METHOD_CHOICES, default="auto",
-                   help="optimiser: auto (Levenberg-Marquardt, pattern-search fallback), lm, pattern; "
-                        "cubic is not implemented yet (default: %(default)s)")
+                   help="optimiser: auto (Levenberg-Marquardt, pattern-search fallback), lm, cubic "
+                        "(Fregly's univariate cubic-fit search; slower), pattern (default: %(default)s)")
     p.add_argument("--scale", action="store_true", help="also fit an isotropic scale factor per model (Zhang)")
     p.add_argument("--starts", default="auto", help="auto, single, mirror, grid64 or a number of extra random starts")
     p.add_argument("--contour", choices=("outer", "all"), default="outer",
@@ -122,9 +122,6 @@ def run_register(*, images, calibrations, models, inits, method="auto", fit_scal
     from sessions.models import load_mesh
     from sessions.pose_files import parse_jt_euler312
 
-    if method == "cubic":
-        raise ValueError("--method cubic (Fregly's univariate cubic-fit search) is not implemented yet; "
-                         "use auto, lm or pattern")
     if len(images) != len(calibrations):
         raise ValueError(f"give one calibration per image: {len(images)} image(s), {len(calibrations)} calibration(s) "
                          "(a second image needs --calibration2, and --calibration2 needs a second image)")

@@ -143,7 +143,6 @@ def test_two_models_with_negative_init_values(files):
     ("size", "calibrated for"),
     ("outside", "outside the image"),
     ("blank", "no usable edges"),
-    ("cubic", "not implemented yet"),
     ("counts", "one --init per --model"),
     ("half-biplane", "one calibration per image"),
 ])
@@ -156,8 +155,6 @@ def test_bad_input_exits_2_with_a_clear_message(files, capsys, case, message):
         init = _init(TRUTH, [300.0, 0, 0, 0, 0, 0])
     elif case == "blank":
         image = files / "blank.png"
-    elif case == "cubic":
-        extra = ["--method", "cubic"]
     elif case == "counts":
         extra = ["--init", init]
     elif case == "half-biplane":
