@@ -137,15 +137,19 @@ def tracking_options(**overrides):
     """The :class:`recon.register.RegistrationOptions` for a frame started from its neighbour's pose.
 
     The neighbour's pose is within a few pixels of the answer at fluoroscopy frame rates, so
-    one start (``starts="single"``: no tilts, no mirrors) and the last two truncation stages
-    (10, 5 px) suffice; the in-plane first stage stays (it keeps an in-plane offset from
-    being absorbed by out-of-plane rotation). Frames whose result is flagged are retried with
-    :func:`fallback_options` by :func:`track_sequence`. ``overrides`` replace any field (e.g.
-    ``method="pattern"``, ``starts="auto"``).
+    one start (``starts="single"``: no tilts, no mirrors) and only the final truncation stage
+    (5 px, after the in-plane first stage) suffice. Measured on a 120-frame single-plane deep
+    knee bend (``fluorokin synth --subject 3 --frames 120``, femur + tibia jointly, seeded at
+    frame 60 from the truth): the same accuracy as the (10, 5) px schedule (in-plane error
+    <= 0.7 mm, rotations median 0.9 / 1.3 deg, max 1.5 / 2.6 deg) in 80 % of its CPU time;
+    dropping the in-plane stage as well is faster still but loses the tibia's rotation
+    (max 3.3 deg) and flags five frames. Frames whose result is flagged not_converged or
+    poor_fit are retried with :func:`fallback_options` by :func:`track_sequence`.
+    ``overrides`` replace any field (e.g. ``method="pattern"``, ``starts="auto"``).
     """
     from .register import RegistrationOptions
 
-    base = dict(starts="single", truncations_px=(10.0, 5.0))
+    base = dict(starts="single", truncations_px=(5.0,))
     base.update(overrides)
     return RegistrationOptions(**base)
 

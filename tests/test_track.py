@@ -124,7 +124,7 @@ def test_a_flagged_frame_is_retried_with_the_fallback_and_the_lower_cost_kept():
                          fallback=full, register=register)
     assert [(v, o is full) for v, o in log] == [(0, False), (1, False), (1, True), (2, False)]
     assert res[1].cost == 0.01 and res[1].poses["femur"].allclose(_truth_pose(1))
-    assert quick.starts == "single" and quick.truncations_px == (10.0, 5.0)
+    assert quick.starts == "single" and quick.truncations_px == (5.0,)
 
 
 def test_a_frame_that_cannot_be_registered_names_the_frame_and_keeps_the_finished_ones():
