@@ -47,8 +47,15 @@ constant)
   Safeguards the paper does not need to state: the spacing stays within ``[tolerances[i]/4,
   max_steps[i]]`` (region 1 at the largest spacing = a flat direction: keep the lowest
   sample), at most ``max_shifts`` recentring shifts and ``max_fits`` fits per 1-D search,
-  and the analytic minimum is kept only if its evaluated cost is no higher than the lowest
-  sample's (the cubic is a model of a noisy cost).
+  and the analytic minimum is moved to only if its evaluated cost is no higher than the
+  lowest sample's. A region-1 fit right after a non-converged region-2 fit ends the 1-D
+  search: a finer spacing than that fit's only sees noise.
+* The result is the lowest value sampled. For random noise that is the luckiest draw and
+  the paper's "minimum of the converged cubic" would be the better estimate; our costs'
+  "noise" is deterministic (contour points switching edges), and keeping the lowest cost
+  measured better: on the synthetic block of tests/test_register.py, 0.05 px / 0.10 deg
+  median error against 0.09 px / 0.16 deg when moving to the cubic's minimum whenever it
+  lies within the fit's ``s``.
 * The paper's sequence order came from a sensitivity analysis; here it is ``dof_order``
   (default: the parameter order).
 * The whole sequence stops when a sweep lowers the objective by less than ``ftol_abs`` or
