@@ -23,10 +23,13 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+from scipy.optimize import least_squares
+from scipy.special import erf
 from scipy.spatial.transform import Rotation
 
 from recon.camera import jointtrack_camera, rebase_to_first_camera
 from recon.costs import BoneState, contour_sample, edge_line_residuals, frame_evidence, model_centre, project_with_jacobian
+from recon.features import normalise_image, sample_map
 from recon.pose import Pose
 from recon.register import RegistrationOptions, register_frame
 from recon.render import silhouette_mask
@@ -160,6 +163,56 @@ def _edge_rms(mesh, pose, evidence) -> float:
     return float(np.sqrt(np.mean(r[near] ** 2)))
 
 
+# An edge-detector-free check of an outline against an image: at every outline point the grey
+# profile across the outline (+/-5 px along the outward normal, bilinear, no smoothing) is fitted
+# with a unit-width erf step at every offset in +/-3.5 px (least squares for level and contrast),
+# giving where the step lies (px, + = outside the outline) and its contrast (8-bit units, + =
+# brighter outside, as around dark metal). A rigid error of the pose in a view shows as the
+# offsets following ``d + t . outward`` with a shift ``t`` (px); a shape (rotation) error as a
+# large spread about it. It shares nothing with the registration's Canny edges and edge lines.
+_PROFILE_PX = np.arange(-5.0, 5.001, 0.25)
+_STEP_GRID_PX = np.arange(-3.5, 3.501, 0.05)
+_STEP_TEMPLATES = 0.5 * (1.0 + erf((_PROFILE_PX[:, None] - _STEP_GRID_PX[None, :]) / np.sqrt(2.0)))
+_STEP_TEMPLATES -= _STEP_TEMPLATES.mean(axis=0)
+
+
+def _step_offsets(image, mesh, pose, camera):
+    """``(offset_px, contrast, outward)`` per outline point of ``mesh`` at ``pose`` (see above)."""
+    smp = contour_sample(mesh, pose, camera, 2.0, contour="outer")
+    uv, _ = project_with_jacobian(smp.points_model, BoneState(pose), model_centre(mesh), camera)
+    img = normalise_image(image) * np.float32(255.0)
+    pts = uv[:, None, :] + _PROFILE_PX[None, :, None] * smp.outward_px[:, None, :]
+    prof = sample_map(img, pts.reshape(-1, 2), outside=np.nan).reshape(len(uv), len(_PROFILE_PX))
+    ok = np.all(np.isfinite(prof), axis=1)
+    x = prof[ok] - prof[ok].mean(axis=1, keepdims=True)
+    num = x @ _STEP_TEMPLATES
+    den = np.sum(_STEP_TEMPLATES ** 2, axis=0)
+    best = np.argmax(num ** 2 / den, axis=1)
+    offset = np.full(len(uv), np.nan)
+    contrast = np.zeros(len(uv))
+    offset[ok] = _STEP_GRID_PX[best]
+    contrast[ok] = num[np.arange(len(best)), best] / den[best]
+    return offset, contrast, smp.outward_px
+
+
+def _step_fit(image, mesh, pose, camera, min_contrast=8.0):
+    """Robust fit of the step offsets by ``d + t . outward``: ``(d_px, t_px (2,), spread_px)`` with the
+    spread the robust (MAD) standard deviation of the offsets about the fit."""
+    offset, contrast, outward = _step_offsets(image, mesh, pose, camera)
+    use = np.isfinite(offset) & (contrast > min_contrast)
+    a = np.concatenate([np.ones((int(use.sum()), 1)), outward[use]], axis=1)
+    p = least_squares(lambda q: a @ q - offset[use], np.zeros(3), loss="soft_l1", f_scale=0.5).x
+    r = a @ p - offset[use]
+    return float(p[0]), p[1:], float(1.4826 * np.median(np.abs(r - np.median(r))))
+
+
+@pytest.fixture(scope="module")
+def subject0_images(subject0, shared_data):
+    folder = shared_data / "jointtrack-subject0-biplane"
+    return {k: [read_image(folder / "cam1" / f"{2 * k:06d}.tif"), read_image(folder / "cam2" / f"{522 + 2 * k:06d}.tif")]
+            for k in BIPLANE_K}
+
+
 @pytest.fixture(scope="module")
 def femur_runs(subject0):
     cams, views, fem, tib, refs, _, masks = subject0
@@ -170,7 +223,7 @@ def femur_runs(subject0):
         for _ in range(2):
             res = register_frame(fem, views[k], _perturbed(refs[k], rng), options=RegistrationOptions())
             runs.append(dict(
-                k=k, origin_px=[_origin_px(c, res.pose, refs[k]) for c in cams],
+                k=k, pose=res.pose, origin_px=[_origin_px(c, res.pose, refs[k]) for c in cams],
                 rot_deg=_rot_errors(res.pose, refs[k]).max(), ref_rms=ref_rms,
                 fit_rms=[_edge_rms(fem, res.pose, v) for v in views[k]], seconds=res.seconds, flags=res.flags))
     for r in runs:
@@ -190,8 +243,60 @@ def test_subject0_biplane_femoral_component(femur_runs):
     assert np.median([r["seconds"] for r in femur_runs]) < 5.0  # ~0.65 s on 2 idle cores
 
 
-@pytest.mark.xfail(reason="the reference is 1-1.7 px RMS off the image edges in some frames, where our "
-                          "edge fit (0.5-0.66 px RMS) lands 1-2.4 px from it", strict=False)
+def test_subject0_biplane_femoral_component_sits_on_the_image_step(subject0, subject0_images, femur_runs):
+    """Checked without the registration's edges (see ``_step_offsets``): every run's outline lies on
+    the image's intensity step in both views -- no shift beyond 0.6 px (measured <= 0.45 px), no
+    larger spread than the reference's worst -- while the reference pose is off it by up to ~2 px
+    (measured 1.1-2.1 px in camera 1 at k = 24, 72, 96, 120, 216 and 1.1-1.3 px in camera 2 at
+    k = 24, 72, 144). Every run that misses the issue's 1 px from the reference in a view does so
+    where the reference itself is more than 1 px off that image: the strict criterion below asks
+    for the reference's error, not for a better fit."""
+    cams, _, fem, _, refs, _, _ = subject0
+    ref_fit = {(k, v): _step_fit(subject0_images[k][v], fem, refs[k], cams[v]) for k in BIPLANE_K for v in (0, 1)}
+    for k in BIPLANE_K:
+        print(f"k{k:03d} reference vs image step: " + "; ".join(
+            f"cam{v + 1} shift {np.round(ref_fit[k, v][1], 2)} px, offset {ref_fit[k, v][0]:+.2f}, spread {ref_fit[k, v][2]:.2f}"
+            for v in (0, 1)))
+    worst_ref_spread = max(f[2] for f in ref_fit.values())
+    for r in femur_runs:
+        for v, cam in enumerate(cams):
+            d, t, spread = _step_fit(subject0_images[r["k"]][v], fem, r["pose"], cam)
+            print(f"k{r['k']:03d} cam{v + 1} ours vs image step: shift {np.round(t, 2)} px, offset {d:+.2f}, spread {spread:.2f}")
+            assert np.linalg.norm(t) <= 0.6 and abs(d) <= 0.5 and spread <= worst_ref_spread, (r["k"], v, d, t, spread)
+            if r["origin_px"][v] >= 1.0:  # a miss of the strict criterion in this view ...
+                assert np.linalg.norm(ref_fit[r["k"], v][1]) > 1.0, (r["k"], v, r["origin_px"], ref_fit[r["k"], v])
+
+
+def test_subject0_femoral_masks_are_the_reference_rendered(subject0, subject0_images):
+    """The femoral masks are not an independent segmentation: their boundary sits at the reference
+    outline moved by one constant (-0.55, -0.48) px (a pixel-corner rasteriser) and ~0.6 px outward
+    in all 22 views, whatever the image says (the image step moves by up to 2 px about the same
+    outline). So IoU against them measures agreement with the reference, and the reference itself
+    only reaches 0.982-0.987 through a pixel-centre renderer."""
+    cams, _, fem, _, refs, _, masks = subject0
+    mask_t, image_t = [], []
+    for k in BIPLANE_K:
+        for v, cam in enumerate(cams):
+            d, t, spread = _step_fit(np.where(masks["fem", k, v], 0, 255).astype(np.uint8), fem, refs[k], cam)
+            assert 0.4 <= d <= 0.8 and spread < 0.45, (k, v, d, t, spread)  # measured 0.53-0.71, 0.30-0.39
+            mask_t.append(t)
+            image_t.append(_step_fit(subject0_images[k][v], fem, refs[k], cam)[1])
+    mask_t, image_t = np.array(mask_t), np.array(image_t)
+    centre = np.median(mask_t, axis=0)
+    print("mask boundary vs reference outline, shift px:", np.round(centre, 2), "max deviation",
+          np.round(np.abs(mask_t - centre).max(axis=0), 2), "; image step vs reference: range",
+          np.round(image_t.min(axis=0), 2), np.round(image_t.max(axis=0), 2))
+    assert np.allclose(centre, [-0.55, -0.5], atol=0.15), centre
+    assert np.abs(mask_t - centre).max() < 0.25, mask_t  # measured <= 0.15
+    assert np.ptp(image_t[:, 0]) > 1.5  # measured -0.48 .. +2.05 (camera 1) / -1.11 .. +1.32 (camera 2)
+
+
+@pytest.mark.xfail(reason="the issue's reference is off the images: an edge-free step fit puts the image 1.1-2.1 px "
+                          "from the reference outline (camera 1, k = 24, 72, 96, 120, 216; camera 2 1.1-1.3 px at "
+                          "k = 24, 72, 144) and within 0.45 px of ours in both views; our poses are 1.1-2.4 px (origin) "
+                          "/ up to 0.8 deg from the reference there (and at k = 168, 240 0.5-0.8 deg where the "
+                          "reference's outline spreads more about the image step than ours); see the two tests above",
+                   strict=False)
 def test_subject0_biplane_femoral_component_strict_issue_criterion(femur_runs):
     bad = [r for r in femur_runs if not (max(r["origin_px"]) < 1.0 and r["rot_deg"] < 0.5)]
     assert not bad, f"{len(bad)} of {len(femur_runs)} runs beyond 1 px / 0.5 deg: {[r['k'] for r in bad]}"
