@@ -273,6 +273,8 @@ def cmd_track(args) -> int:
         box: dict = {}
         bar = _Bar(len(frames), verbose=args.progress)
 
+        finished = threading.Event()
+
         def work():
             try:
                 box["run"] = track_study(study, bones=bones, frames=frames, seeds=seeds, predict=args.predict,
@@ -280,18 +282,22 @@ def cmd_track(args) -> int:
                                          on_frame=bar.frame, cancel=cancel)
             except BaseException as exc:  # handed to the main thread
                 box["error"] = exc
+            finally:
+                finished.set()
 
         # the registration runs in a worker so that Ctrl-C in the main thread can cancel it cleanly
+        # (waiting on an Event: an interrupted Thread.join can leave is_alive() wrong before Python 3.13)
         worker = threading.Thread(target=work, name="fluorokin-track", daemon=True)
         worker.start()
         interrupted = False
-        while worker.is_alive():
+        while not finished.is_set():
             try:
-                worker.join(0.2)
+                finished.wait(0.2)
             except KeyboardInterrupt:
                 interrupted = True
                 cancel.cancel()
                 echo("fluorokin track: interrupted; stopping after the current iteration (finished frames are kept)")
+        worker.join()
         bar.close()
         error = box.get("error")
         run = box.get("run") if error is None else getattr(error, "run", None)

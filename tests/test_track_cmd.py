@@ -283,3 +283,44 @@ def test_kneel1_tracked_from_one_reference_pose_agrees_with_the_references_in_th
             assert px < 1.0 and rot.max() < 1.0, (bone, f, px, rot)
     report = json.loads((tmp_path / "k.json").read_text())
     assert [e["status"] for e in report["per_frame"]] == ["tracked", "tracked"]
+
+
+def test_ctrl_c_keeps_the_finished_frames_and_writes_what_it_has(tracked, tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    _, session = tracked
+    copy = tmp_path / "interrupted"
+    shutil.copytree(session, copy)
+    cmd = [sys.executable, "-m", "viewer.cli", "track", str(copy), "--out", str(tmp_path / "i.tra"),
+           "--seed-from-truth", "24", "--frames", "24-39", "--progress", "--json", str(tmp_path / "i.json")]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=Path(__file__).resolve().parents[1])
+    lines = []
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        line = proc.stderr.readline()
+        lines.append(line)
+        if line.strip().startswith("frame") or not line:
+            break
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    err = "".join(lines) + err
+    assert proc.returncode == 130, err
+    assert "interrupted" in err and "finished frame(s) kept" in err, err
+    report = json.loads((tmp_path / "i.json").read_text())
+    done = [e["frame"] for e in report["per_frame"] if e["status"] == "tracked"]
+    assert report["cancelled"] and 1 <= len(done) < 16, report["frames_tracked"]
+    rows = read_tra(tmp_path / "i.tra")
+    from sessions.store import Study
+
+    with Study.open(copy) as st:
+        for f in range(24, 40):
+            rec = st.pose(f, "femur", "optimised")
+            assert (rec is not None) == (f in done), f
+            if f in done:
+                assert rows[f][0].allclose(rec.pose, 1e-9, 1e-9)
+            else:
+                assert rows[f] == [None, None]
