@@ -242,9 +242,57 @@ def _per_bone(value, n_bones: int, what: str) -> np.ndarray:
     return v
 
 
+def hessian_directions(f, x0, h, blocks) -> tuple[np.ndarray, np.ndarray]:
+    """Poll directions from a finite-difference Hessian of ``f`` at ``x0``: ``(directions (m, n), steps (m,))``.
+
+    ``h`` (n,) are the difference steps (they also set the scale of each coordinate); ``blocks``
+    lists the index groups (one per bone) whose Hessians are taken separately (cross terms
+    between bones are ignored). In each block the coordinates are scaled by ``h``, the Hessian
+    (second differences with steps ``h``: ``1 + 2k^2`` evaluations for ``k`` coordinates) is
+    made positive by taking absolute eigenvalues, and each eigenvector becomes a direction with
+    the step that raises the quadratic model as much as one step ``h`` along the stiffest one,
+    capped at 4 ``h``. Directions along which the energy is coupled (e.g. depth with
+    out-of-plane rotation in one view) are then searched as one.
+    """
+    x0 = np.asarray(x0, float)
+    h = np.asarray(h, float)
+    n = len(x0)
+    f0 = f(x0)
+    dirs, steps = [], []
+    for idx in blocks:
+        idx = list(idx)
+        k = len(idx)
+        hess = np.zeros((k, k))
+
+        def at(*moves):
+            x = x0.copy()
+            for i, s in moves:
+                x[idx[i]] += s * h[idx[i]]
+            return f(x)
+
+        for i in range(k):
+            hess[i, i] = at((i, 1)) - 2 * f0 + at((i, -1))
+        for i in range(k):
+            for j in range(i + 1, k):
+                hess[i, j] = hess[j, i] = (at((i, 1), (j, 1)) - at((i, 1), (j, -1)) - at((i, -1), (j, 1))
+                                           + at((i, -1), (j, -1))) / 4.0
+        if not np.all(np.isfinite(hess)):
+            hess = np.eye(k)
+        lam, vec = np.linalg.eigh(hess)
+        lam = np.abs(lam)
+        top = max(float(lam.max()), 1e-12)
+        for q in range(k):
+            t = min(math.sqrt(top / max(float(lam[q]), top / 16.0)), 4.0)
+            d = np.zeros(n)
+            d[idx] = vec[:, q] * h[idx]  # back to the units of x
+            dirs.append(d)
+            steps.append(t)
+    return np.array(dirs), np.array(steps)
+
+
 def register_energy(energy, init, *, method: str = "pattern", names=None, steps=(2.0, 2.0, 2.0, 1.0, 1.0, 2.0),
                     tolerances=(0.05, 0.05, 0.05, 0.05, 0.05, 0.1), max_steps=(6.0, 6.0, 6.0, 4.0, 4.0, 10.0),
-                    inplane_first: bool = True, max_evaluations: int | None = 4000,
+                    inplane_first: bool = True, directions: str = "axes", max_evaluations: int | None = 4000,
                     search_options: dict | None = None, callback=None, cancel=None) -> EnergyResult:
     """Minimise a scalar ``energy`` (see the module notes) over the poses of its bones.
 
@@ -265,6 +313,13 @@ def register_energy(energy, init, *, method: str = "pattern", names=None, steps=
         bone): the initial step / sample spacing, the stopping size and the largest step.
         The depth (``z_mm``) is nearly flat in a single view: its largest step is kept small so
         that the search does not run along it.
+    directions : pattern search only: "hessian" polls, in every stage after the in-plane
+        one, along the eigenvectors of a finite-difference Hessian at the stage's start
+        (:func:`hessian_directions`, ~73 evaluations per bone), because the DOFs of a single
+        view are coupled (the energy falls along a diagonal valley that coordinate polls cannot
+        follow); "axes" (default) polls along the local parameters. Measured on the synthetic
+        knee frames: no better than "axes" for the hybrid energy and the DRR (the stages stop
+        at the same points), at ~73 more evaluations per bone and stage.
     inplane_first : begin with a search of the first energy over camera 1's in-plane DOFs only
         (x, y and the rotation about the line of sight of every bone; Fregly orders his search
         the same way), so that an in-plane offset is not absorbed by out-of-plane rotation.
@@ -281,11 +336,13 @@ def register_energy(energy, init, *, method: str = "pattern", names=None, steps=
 
     from .costs import apply_step
     from .pose import Pose
-    from .progress import Cancelled, Progress
+    from .progress import Cancelled, Progress, check_cancelled
     from .search import cubic_fit_search, pattern_search
 
     if method not in ENERGY_METHODS:
         raise ValueError(f"unknown method {method!r} (expected one of {', '.join(ENERGY_METHODS)})")
+    if directions not in ("hessian", "axes"):
+        raise ValueError(f"directions must be 'hessian' or 'axes', got {directions!r}")
     schedule = list(energy) if isinstance(energy, (list, tuple)) else [energy]
     if not schedule:
         raise ValueError("need at least one energy")
@@ -367,7 +424,17 @@ def register_energy(energy, init, *, method: str = "pattern", names=None, steps=
         opts = dict(search_options or {})
         y0 = base[idx]
         try:
-            if method == "pattern":
+            if method == "pattern" and directions == "hessian" and len(dofs) == 6 * nb:
+                check_cancelled(cancel, result_of(e, base, done["iterations"], done["evaluations"], False, True))
+                blocks = [list(range(6 * b, 6 * b + 6)) for b in range(nb)]
+                dirs, t = hessian_directions(f, y0, h[idx], blocks)
+                done["evaluations"] += 1 + 72 * nb
+                # steps in units of each direction; tolerances: the coordinate tolerance over the
+                # direction's largest per-coordinate extent
+                extent = np.max(np.abs(dirs) / tol[idx][None, :], axis=1)
+                sr = pattern_search(f, y0, t, tolerances=1.0 / extent, max_steps=4.0 * t, directions=dirs,
+                                    max_evaluations=max_evaluations, callback=report, cancel=cancel, **opts)
+            elif method == "pattern":
                 sr = pattern_search(f, y0, h[idx], tolerances=tol[idx], max_steps=cap[idx],
                                     max_evaluations=max_evaluations, callback=report, cancel=cancel, **opts)
             else:

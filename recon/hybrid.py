@@ -42,12 +42,20 @@ Scores (per bone and view; averaged over the bones and views)
     form, in [0, 1], blind to contrast polarity as the printed one is).
 ``E_h`` homogeneity score (eq. 17): for each model outline point ``i`` the square window ``n(i)``
     (``homogeneity_radius_px``, default 4 px: 9 x 9) is split by the silhouette into its inside
-    and outside pixels; ``E_h(i)`` = mean absolute deviation of ``I_1`` from its mean over the
-    inside pixels + the same over the outside pixels (``n_in``, ``n_out`` read as the pixel
-    counts of the two parts of the window). The paper sums over the contour; we average over
-    the outline points, so that a smaller or partly hidden outline cannot lower the score. In
-    units of the full intensity scale; minimal when the outline separates two homogeneous
-    regions.
+    and outside pixels. ``homogeneity="paper"``: ``E_h(i)`` = mean absolute deviation of ``I_1``
+    from its mean over the inside pixels + the same over the outside pixels (``n_in``, ``n_out``
+    read as the pixel counts of the two parts of the window), in units of full scale. That
+    form is not minimal at the true pose of a bone: a window over any flat stretch of soft
+    tissue is as homogeneous as a window split exactly at the bone's edge, and the cortical rim
+    makes the inside heterogeneous, so on our synthetic frames it *drops* as the model slides
+    off the bone (the paper is inconsistent here too: the text says ``E_h`` is minimal at the
+    match, its Fig. 7(c) shows a sharp maximum). ``homogeneity="ratio"`` (default) normalises
+    each window by its unsplit deviation: ``E_h(i) = (SAD_in + SAD_out) / SAD_window`` with
+    ``SAD`` the sums of absolute deviations from the part's mean -- 1 where the split explains
+    nothing (flat areas, the wrong place), near 0 where the outline separates two homogeneous
+    regions (an L1 within/total ratio, as in Fisher's criterion). Either way the paper's sum
+    over the contour is replaced by the mean over the outline points, so that a smaller or
+    partly hidden outline cannot lower the score.
 ``E_c`` collision score (eq. 18, Algorithm 2): :class:`CondyleCollision` -- ``C H`` with the
     Heaviside ``H`` = 1 when a femoral-condyle vertex lies at or below the tibial-plateau vertex
     under it, measured as heights above the tibia's bottom plane (see the class).
@@ -464,13 +472,18 @@ class HybridEnergy:
         occluding contours, e.g. the second condyle, as model edges of ``E_e``; ``E_h`` always
         uses the outline).
     neighbour_mask : apply ``u(x)`` (two bones).
+    homogeneity : "ratio" (default) or "paper" (see the module notes).
+    edge_offset_px : the edge-bias correction of :class:`recon.costs.FrameCost` for ``E_e``: model
+        outline points are compared with the image edges ``edge_offset_px`` inside the outline
+        (blurred, attenuated edges lie inside the true outline and pull the model away from the
+        source). 0 (default) is the paper's energy.
     """
 
     def __init__(self, meshes: Sequence[SurfaceMesh], views: Sequence[HybridView], *,
                  weights: HybridWeights = HybridWeights(), collision: CondyleCollision | None = None,
                  edge_sigma_px: float = 1.5, region_sigma_px: float = 2.0, homogeneity_radius_px: int = 4,
                  spacing_px: float = 1.0, contour: str = "outer", neighbour_mask: bool = True,
-                 homogeneity: str = "ratio"):
+                 homogeneity: str = "ratio", edge_offset_px: float = 0.0):
         self.meshes = list(meshes)
         self.views = list(views)
         if not 1 <= len(self.meshes) <= 2 or not 1 <= len(self.views) <= 2:
@@ -493,6 +506,9 @@ class HybridEnergy:
         if homogeneity not in ("ratio", "paper"):
             raise ValueError(f"homogeneity must be 'ratio' or 'paper', got {homogeneity!r}")
         self.homogeneity = homogeneity
+        if not math.isfinite(float(edge_offset_px)):
+            raise ValueError(f"edge_offset_px must be a finite number of pixels, got {edge_offset_px!r}")
+        self.edge_offset_px = float(edge_offset_px)
         if int(homogeneity_radius_px) < 1:
             raise ValueError("homogeneity_radius_px must be at least 1")
         self.weights = weights
@@ -517,7 +533,7 @@ class HybridEnergy:
                             edge_sigma_px=self.edge_sigma_px * f, region_sigma_px=self.region_sigma_px * f,
                             homogeneity_radius_px=max(1, int(round(self.homogeneity_radius_px * f))),
                             spacing_px=self.spacing_px, contour=self.contour, neighbour_mask=self.neighbour_mask,
-                            homogeneity=self.homogeneity)
+                            homogeneity=self.homogeneity, edge_offset_px=self.edge_offset_px)
 
     # -- pieces -------------------------------------------------------------------------------
     def masks(self, states: Sequence[BoneState], v: int) -> tuple[Roi, list[np.ndarray]]:
@@ -530,8 +546,9 @@ class HybridEnergy:
         return roi, masks
 
     def outline_px(self, b: int, state: BoneState, v: int, contour: str = "outer", *, mask=None,
-                   roi: Roi | None = None) -> np.ndarray:
-        """Bone ``b``'s model edge points ``C_2`` in view ``v`` (pixels). ``mask``/``roi``: the bone's
+                   roi: Roi | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Bone ``b``'s model edge points ``C_2`` in view ``v``: ``(uv (N, 2) px, outward (N, 2))`` with the
+        outline's outward unit image direction (0 for internal contours). ``mask``/``roi``: the bone's
         silhouette at ``state`` over ``roi`` (from :meth:`masks`), handed to
         :func:`recon.costs.contour_sample` through its ``mask_cache`` so that the outline test does
         not rasterise the model a second time."""
@@ -543,8 +560,8 @@ class HybridEnergy:
             cache["mask"] = (corners, (mask, roi.x0, roi.y0))
         smp = contour_sample(mesh, state, cam, self.spacing_px, contour=contour, mask_cache=cache)
         if len(smp) == 0:
-            return np.empty((0, 2))
-        return cam.project(state.world_points(smp.points_model, self.centres[b]))
+            return np.empty((0, 2)), np.empty((0, 2))
+        return cam.project(state.world_points(smp.points_model, self.centres[b])), smp.outward_px
 
     def evaluate(self, states: Sequence[BoneState]) -> EnergyValue:
         states = [s if isinstance(s, BoneState) else BoneState(s) for s in states]
@@ -560,9 +577,13 @@ class HybridEnergy:
                 other = None
                 if self.neighbour_mask and len(states) == 2:
                     other = masks[1 - b]
-                outline = self.outline_px(b, state, v, "outer", mask=masks[b], roi=roi)
-                edges = outline if self.contour == "outer" else self.outline_px(b, state, v, "all", mask=masks[b],
-                                                                                roi=roi)
+                outline, outward = self.outline_px(b, state, v, "outer", mask=masks[b], roi=roi)
+                if self.contour == "all":
+                    edges, outward = self.outline_px(b, state, v, "all", mask=masks[b], roi=roi)
+                else:
+                    edges = outline
+                if self.edge_offset_px != 0.0:
+                    edges = edges - self.edge_offset_px * outward
                 key = f"{self.meshes[b].name}/{view.camera.name}"
                 if w.edge > 0:
                     ee.append(self._edge_score(edges, view, roi, other))
