@@ -80,7 +80,7 @@ from .progress import Cancelled, CancelToken, Progress, ProgressCallback
 from .shape_data import apply_transform, similarity_transform
 
 __all__ = [
-    "ShapeModel", "pca_shape_model", "kpca_shape_model", "model_frame_transform", "ReconstructionOptions",
+    "ShapeModel", "coupled_population", "pca_shape_model", "kpca_shape_model", "model_frame_transform", "ReconstructionOptions",
     "ReconstructionResult", "reconstruct_sequence", "STRATEGIES", "SHAPE_OPTIMISERS",
 ]
 
@@ -107,6 +107,8 @@ class ShapeModel:
     sd: np.ndarray
     _vertices: object = field(repr=False)
     _jacobian: object = field(repr=False)
+    n_output: int | None = None
+    output_faces: np.ndarray | None = None
 
     @property
     def n_params(self) -> int:
@@ -128,6 +130,18 @@ class ShapeModel:
     def coefficients(self, z) -> np.ndarray:
         return np.asarray(z, float) * self.sd
 
+    @property
+    def n_bone_vertices(self) -> int:
+        """Vertices of the bone itself (the leading ones; the rest belong to attached bones)."""
+        return self.n_vertices if self.n_output is None else int(self.n_output)
+
+    def bone_mesh(self, vertices) -> SurfaceMesh:
+        """The bone alone (without attached bones, e.g. the tibia without its fibula)."""
+        v = np.asarray(vertices, float).reshape(-1, 3)
+        if self.n_output is None:
+            return self.template.with_vertices(v)
+        return SurfaceMesh(v[: self.n_output], self.output_faces, name=self.name)
+
 
 def model_frame_transform(shape_mean, model_vertices) -> np.ndarray:
     """The rigid 4x4 taking a shape model's frame (e.g. the aligned population frame) onto a
@@ -141,9 +155,29 @@ def model_frame_transform(shape_mean, model_vertices) -> np.ndarray:
     return similarity_transform(a, b, scaling=False)
 
 
-def pca_shape_model(pca, faces, *, to_model=None, n_components: int | None = None, name: str = "bone") -> ShapeModel:
+def coupled_population(main, *attached):
+    """One :class:`recon.shapes.BonePopulation` of a bone with others rigidly attached (the tibia with
+    its fibula: both are in every image), from a coupled model (shared scores): the main bone's
+    vertices first. Returns ``(population, n_main_vertices, main_faces)``."""
+    from .shapes import BonePopulation
+
+    pops = (main, *attached)
+    for p in attached:
+        if p.subject_scores.shape != main.subject_scores.shape or not np.allclose(p.subject_scores, main.subject_scores):
+            raise ValueError(f"{p.bone} and {main.bone} are not one coupled model (their subject scores differ)")
+    offsets = np.cumsum([0] + [p.n_vertices for p in pops])
+    combined = BonePopulation(
+        main.bone, main.side, np.vstack([p.mean_vertices for p in pops]),
+        np.vstack([p.faces + o for p, o in zip(pops, offsets)]), np.vstack([p.modes for p in pops]),
+        main.variances_mm2, main.subject_scores, {}, main.outlier_subjects)
+    return combined, main.n_vertices, main.faces
+
+
+def pca_shape_model(pca, faces, *, to_model=None, n_components: int | None = None, name: str = "bone",
+                    n_output: int | None = None, output_faces=None) -> ShapeModel:
     """A :class:`recon.ssm.PCAModel` as a :class:`ShapeModel`; ``to_model`` (4x4 rigid) maps the
-    PCA's frame into the bone's model frame."""
+    PCA's frame into the bone's model frame. ``n_output``/``output_faces``: the leading vertices
+    and faces of the bone itself when the model carries attached bones (:func:`coupled_population`)."""
     k = pca.n_components if n_components is None else int(n_components)
     if not 1 <= k <= pca.n_components:
         raise ValueError(f"n_components must be in 1..{pca.n_components}, got {n_components}")
@@ -162,11 +196,12 @@ def pca_shape_model(pca, faces, *, to_model=None, n_components: int | None = Non
         return basis
 
     template = SurfaceMesh(mean, faces, name=name)
-    return ShapeModel(name, "pca", template, sd, vertices, jacobian)
+    return ShapeModel(name, "pca", template, sd, vertices, jacobian, n_output, output_faces)
 
 
 def kpca_shape_model(kpca, faces, *, to_model=None, n_components: int | None = None, n_neighbours=None,
-                     fd_step: float = 0.05, name: str = "bone") -> ShapeModel:
+                     fd_step: float = 0.05, name: str = "bone", n_output: int | None = None,
+                     output_faces=None) -> ShapeModel:
     """A :class:`recon.kpca.KernelPCA` as a :class:`ShapeModel`: vertices are the pre-image
     (Algorithm 1) of the feature-space point ``theta = sd * z``; the Jacobian is a central
     finite difference of the pre-image (``fd_step`` in units of z)."""
@@ -189,7 +224,7 @@ def kpca_shape_model(kpca, faces, *, to_model=None, n_components: int | None = N
         return out
 
     template = SurfaceMesh(vertices(np.zeros(k)), faces, name=name)
-    return ShapeModel(name, "kpca", template, sd, vertices, jacobian)
+    return ShapeModel(name, "kpca", template, sd, vertices, jacobian, n_output, output_faces)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -266,7 +301,7 @@ class ReconstructionResult:
     """What :func:`reconstruct_sequence` found.
 
     bones : bone names in parameter order. meshes : ``{bone: SurfaceMesh}`` (model frame, the
-    shape model's vertex order). poses : ``{frame: {bone: Pose}}`` (model -> camera 1).
+    shape model's vertex order; the bone alone, without attached bones). full_meshes: with them. poses : ``{frame: {bone: Pose}}`` (model -> camera 1).
     z : standardised coefficients per bone; coefficients : raw ones (PCA scores mm, KPCA theta).
     cost, terms : final cost (edge terms frame-averaged + prior) and its parts.
     history : one dict per stage / iteration (stage, cost, terms, seconds since the start).
@@ -290,6 +325,7 @@ class ReconstructionResult:
     strategy: str = "joint"
     flags: dict = field(default_factory=dict)
     left_out: list = field(default_factory=list)
+    full_meshes: dict = field(default_factory=dict)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -411,11 +447,12 @@ class _Driver:
         zs = self.seq.split(z)
         self.timings["total"] = time.perf_counter() - self.t0
         return ReconstructionResult(
-            list(self.names), {n: m for n, m in zip(self.names, meshes)},
+            list(self.names), {n: mdl.bone_mesh(m.vertices) for n, mdl, m in zip(self.names, self.seq.models, meshes)},
             {f: dict(poses[f]) for f in self.frames}, {n: zi.copy() for n, zi in zip(self.names, zs)},
             {n: mdl.coefficients(zi) for n, mdl, zi in zip(self.names, self.seq.models, zs)},
             float(cost), dict(terms), list(self.history), dict(self.timings), self.iterations, self.rounds,
-            converged, cancelled, list(self.frames), self.o.strategy)
+            converged, cancelled, list(self.frames), self.o.strategy,
+            full_meshes={n: m for n, m in zip(self.names, meshes)})
 
     def check(self, z, poses):
         if self.cancel is not None and self.cancel.cancelled:
@@ -473,20 +510,24 @@ class _Driver:
 
     # -- outlier frames ---------------------------------------------------------------------
     def screen(self, z, poses):
-        """Re-register frames whose cost is far above the median from their neighbours' poses (a
-        frame caught in another minimum), then leave the frames that stay bad out of the cost."""
+        """Frames whose cost is above ``outlier_factor`` times the lower quartile (and above
+        ``outlier_min_cost``) are re-registered from their nearest good neighbours' poses (a frame
+        caught in another minimum), nearest first, so a rescued frame seeds the next; the frames
+        that stay bad are left out of the cost (``ReconstructionResult.left_out``)."""
         from .register import register_frame
 
         tau = float(self.o.truncations_px[-1])
         costs = _frame_costs(self.seq, z, poses, tau)
-        med = float(np.median(list(costs.values())))
-        limit = max(self.o.outlier_factor * med, self.o.outlier_min_cost)
-        bad = [f for f in self.frames if costs[f] > limit]
+        ref = float(np.percentile(list(costs.values()), 25))
+        limit = max(self.o.outlier_factor * ref, self.o.outlier_min_cost)
         good = [f for f in self.frames if costs[f] <= limit]
+        bad = [f for f in self.frames if costs[f] > limit]
         meshes, _ = self.seq.meshes(z)
         named = dict(zip(self.names, meshes))
         poses = {f: dict(p) for f, p in poses.items()}
-        for f in bad:
+        while bad and good:  # nearest to a good frame first; a rescued frame seeds its neighbours
+            f = min(bad, key=lambda b: min(abs(b - g) for g in good))
+            bad.remove(f)
             self.check(z, poses)
             seeds = sorted(good, key=lambda g: abs(g - f))[:2]
             opts = self.o.stage1_options(True, len(self.seq.views[f]))
@@ -500,6 +541,8 @@ class _Driver:
                 if c < costs[f]:
                     costs[f] = c
                     poses[f] = {n: res.poses[n] for n in self.names}
+            if costs[f] <= limit:
+                good.append(f)
         self.seq.active = [f for f in self.frames if costs[f] <= limit] or list(self.frames)
         self.left_out = [f for f in self.frames if f not in self.seq.active]
         return poses

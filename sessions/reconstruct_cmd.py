@@ -121,13 +121,15 @@ def shape_models_for(populations: dict, bones, method: str, model_meshes: dict, 
     """``({bone: recon.reconstruct.ShapeModel}, info)`` trained on the documented split (a synthetic
     subject moved out of training), placed in each bone's model frame (the study's model)."""
     from recon.kpca import KernelPCA
-    from recon.reconstruct import kpca_shape_model, model_frame_transform, pca_shape_model
+    from recon.reconstruct import coupled_population, kpca_shape_model, model_frame_transform, pca_shape_model
     from recon.shape_data import HeldOutSplit, held_out_split, training_set
     from recon.ssm import PCAModel
 
     models, info = {}, {}
     for b in bones:
-        pop = populations[b]
+        pop, n_out, out_faces = populations[b], None, None
+        if b == "tibia" and "fibula" in populations:  # the fibula shows in every image: carry it along
+            pop, n_out, out_faces = coupled_population(populations["tibia"], populations["fibula"])
         split = held_out_split(pop.n_subjects, exclude=pop.outlier_subjects)
         if exclude_subject is not None and int(exclude_subject) in split.train:
             s = int(exclude_subject)
@@ -135,18 +137,20 @@ def shape_models_for(populations: dict, bones, method: str, model_meshes: dict, 
                                  tuple(sorted(split.test + (s,))), split.excluded, split.seed)
         ts = training_set(pop, split)
         mesh = model_meshes[b]
-        if mesh.n_vertices != ts.n_vertices:
+        n_bone = ts.n_vertices if n_out is None else n_out
+        if mesh.n_vertices != n_bone:
             raise ValueError(f"{b}: the study's model has {mesh.n_vertices} vertices but the {b} shape model has "
-                             f"{ts.n_vertices}; reconstruct needs the model to be the SSM mesh (ssm:{b}) in its vertex order")
+                             f"{n_bone}; reconstruct needs the model to be the SSM mesh (ssm:{b}) in its vertex order")
         k = int(components)
+        kw = dict(name=b, n_output=n_out, output_faces=out_faces)
         if method == "kpca":
             kp = KernelPCA.fit(ts.shapes, sigma_mm=float(sigma_mm), n_components=k)
-            t = model_frame_transform(kp.mean_shape(), mesh.vertices)
-            models[b] = kpca_shape_model(kp, mesh.faces, to_model=t, name=b)
+            t = model_frame_transform(kp.mean_shape()[:n_bone], mesh.vertices)
+            models[b] = kpca_shape_model(kp, ts.faces, to_model=t, **kw)
         else:
             pca = PCAModel.fit(ts.shapes, n_components=k)
-            t = model_frame_transform(pca.mean, mesh.vertices)
-            models[b] = pca_shape_model(pca, mesh.faces, to_model=t, name=b)
+            t = model_frame_transform(pca.mean.reshape(-1, 3)[:n_bone], mesh.vertices)
+            models[b] = pca_shape_model(pca, ts.faces, to_model=t, **kw)
         info[b] = {"training_subjects": len(split.train), "held_out": list(split.test), "components": k,
                    "population_to_model": t.tolist()}
     return models, info
@@ -285,7 +289,8 @@ def _snapped_outline(mesh_world, ev, max_px: float = 3.0) -> list:
     return out
 
 
-def _lsd(study, bones, templates, views, init):
+def _lsd(study, bones, models, views, init):
+    templates = {b: models[b].template for b in bones}
     from recon.laplacian import deform_to_contours
     from recon.costs import BoneState, visible_fraction
 
@@ -307,7 +312,7 @@ def _lsd(study, bones, templates, views, init):
             contours.append(lines)
         res = deform_to_contours(world, [ev.camera for ev in views[frame]], contours, correspondence="closest")
         inv = np.linalg.inv(pose.matrix)
-        meshes[b] = templates[b].with_vertices(res.mesh.vertices @ inv[:3, :3].T + inv[:3, 3])
+        meshes[b] = models[b].bone_mesh(res.mesh.vertices @ inv[:3, :3].T + inv[:3, 3])
         used[b] = frame
     for f in init:
         poses[f] = dict(init[f])
@@ -362,12 +367,13 @@ def run_reconstruct(study_path, out, *, bones=("femur", "tibia"), method: str = 
         if populations is None:
             from .population import load_population
 
-            populations = load_population(bones=tuple(bones), side=study.side)
+            populations = load_population(bones=tuple(bones) + (("fibula",) if "tibia" in bones else ()),
+                                          side=study.side)
         subject = truth.get("subject") if truth else None
         models, model_info = shape_models_for(
             populations, bones, "pca" if method == "lsd" else method, model_meshes, components=components,
             sigma_mm=sigma_mm, exclude_subject=subject if isinstance(subject, int) else None)
-        templates = {b: models[b].template for b in bones}
+        templates = {b: models[b].template for b in bones}  # with attached bones (the tibia's fibula)
         t_track = time.perf_counter()
         views = None
         if imported:
@@ -381,7 +387,7 @@ def run_reconstruct(study_path, out, *, bones=("femur", "tibia"), method: str = 
         opts = options or ReconstructionOptions(strategy=strategy, shape_optimiser=shape_optimiser)
         left_out, history, timings = [], [], {}
         if method == "lsd":
-            meshes, poses, lsd_frames = _lsd(study, bones, templates, views, init)
+            meshes, poses, lsd_frames = _lsd(study, bones, models, views, init)
             z = {}
             timings = {"lsd": time.perf_counter() - t_start}
         else:
@@ -408,7 +414,8 @@ def run_reconstruct(study_path, out, *, bones=("femur", "tibia"), method: str = 
             if truth is not None:
                 tm = staging / "study" / "evaluation" / f"{b}_true.ply"
                 if tm.is_file():
-                    entry["evaluation"] = _evaluation(meshes[b].vertices, load_mesh(tm), templates[b].vertices)
+                    entry["evaluation"] = _evaluation(meshes[b].vertices, load_mesh(tm),
+                                                      templates[b].vertices[: models[b].n_bone_vertices])
             report["bones"][b] = entry
         pose_json = {}
         for f in sorted(poses):
