@@ -105,6 +105,29 @@ def test_single_plane_command_writes_the_result(files, capsys):
     assert "wrote" in capsys.readouterr().out
 
 
+def test_cubic_method_through_the_command(files):
+    """--method cubic (Fregly's univariate cubic-fit search) from the issue's start range, next to
+    --method lm from the same start."""
+    init = _init(TRUTH, [2.5, -2.0, 18.0, 3.5, -3.0, 3.0])
+    got = {}
+    for method in ("cubic", "lm"):
+        out = files / f"r-{method}.json"
+        rc = main(["register", str(files / "one1.png"), "--calibration", str(files / "cam1.txt"),
+                   "--model", str(files / "femur.stl"), "--init", init, "--out", str(out),
+                   "--method", method, "--starts", "single", "--edge-offset", "0"])
+        assert rc == 0
+        res = json.loads(out.read_text())
+        assert res["method"] == method and res["converged"] and res["flags"] == []
+        got[method] = res
+    assert got["cubic"]["evaluations"] > 10 * got["lm"]["evaluations"]
+    cubic, lm = _pose(got["cubic"]["pose_jts"]), _pose(got["lm"]["pose_jts"])
+    assert pose_distance(cubic, TRUTH)[1] < 0.5
+    assert abs(cubic.translation_mm[0] - TRUTH.translation_mm[0]) < 0.3
+    assert abs(cubic.translation_mm[1] - TRUTH.translation_mm[1]) < 0.3
+    assert got["cubic"]["cost"] < 1.5 * got["lm"]["cost"]
+    assert pose_distance(cubic, lm)[1] < 0.5
+
+
 def test_biplane_command_with_scale(files):
     # flat-shaded synthetic frames have unbiased edges: no edge-offset correction, so the
     # fitted scale must come out 1 (with the default 0.5 px correction it is ~1.006)
