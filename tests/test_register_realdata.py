@@ -10,15 +10,19 @@
   (no reference pose: IoU against its masks in both views), started from JointTrack Auto's
   single-plane estimate for camera 1.
 
-Measured (see the assertions): on the biplane frames our registration fits the image edges
-to 0.5-0.66 px RMS in both views in every frame, while the reference pose leaves 0.45-1.7 px
-(spatially structured: one side of the outline outside the edges, the opposite side
-inside); in the frames where the reference is 1-1.7 px off the edges, our pose is 1-2.4 px
-from it. So the issue's 1 px / 0.5 deg agreement with the reference holds only in part of
-the frames; the strict form is kept as an expected failure so that the gap stays visible.
+Measured (see the assertions and ``_step_offsets``, an edge-detector-free check that fits an erf
+step to the raw grey profile across the outline): our femoral poses lie on the images' intensity
+step in both views in every frame (rigid shift <= 0.47 px), whereas the reference pose is 1.1-2.1 px
+off it in camera 1 at k = 24, 72, 96, 120, 216 and 1.1-1.3 px in camera 2 at k = 24, 72, 144; the
+masks are not an independent segmentation but the reference (femur) or an unpublished pose (tray)
+drawn with a half-pixel-shifted, ~0.6 px dilated rasteriser. So the issue's 1 px / 0.5 deg agreement
+with the reference and IoU >= 0.95 against the tray masks hold only in part of the frames; the strict
+forms are kept as expected failures (with the numbers) so that the gap stays visible.
 """
 
 from __future__ import annotations
+
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -312,7 +316,7 @@ def tibia_runs(subject0):
         res = register_frame(tib, views[k], _perturbed(starts[k], rng),
                              options=RegistrationOptions(starts="mirror", depth_search_mm=80.0))
         ious = [_iou(silhouette_mask(tib, res.pose, c), masks["tib", k, v]) for v, c in enumerate(cams)]
-        runs.append(dict(k=k, iou=ious, seconds=res.seconds, start=res.starts[res.best_start].label))
+        runs.append(dict(k=k, pose=res.pose, iou=ious, seconds=res.seconds, start=res.starts[res.best_start].label))
         print(f"k{k:03d} tibial tray IoU {np.round(ious, 4)} {res.seconds:.2f} s (kept start: {runs[-1]['start']})")
     return runs
 
@@ -325,8 +329,58 @@ def test_subject0_biplane_tibial_tray(tibia_runs):
     assert np.median([r["seconds"] for r in tibia_runs]) < 8.0  # ~1.5 s on 2 idle cores
 
 
-@pytest.mark.xfail(reason="in some frames one view of the tray lands at IoU 0.93-0.95 (measured: 6-7 of 11 frames "
-                          ">= 0.95 in both views, all >= 0.928)", strict=False)
+# How the dataset's masks were drawn (measured by test_subject0_femoral_masks_are_the_reference_rendered):
+# the outline moved by (-0.55, -0.48) px and ~0.6 px outward.
+MASK_SHIFT_PX, MASK_DILATION_PX = (-0.55, -0.48), 0.6
+
+
+def _dataset_style_mask(mesh, pose, camera, like, supersample=4):
+    """``mesh`` at ``pose`` drawn the way the dataset's masks are (shifted, dilated; rendered at
+    ``supersample`` x over the bounding box of the mask ``like``, plus a margin)."""
+    rows, cols = np.nonzero(like)
+    r0, c0 = max(rows.min() - 12, 0), max(cols.min() - 12, 0)
+    r1, c1 = min(rows.max() + 13, camera.height), min(cols.max() + 13, camera.width)
+    s = supersample
+    crop = replace(camera, width=(c1 - c0) * s, height=(r1 - r0) * s, fx=camera.fx * s, fy=camera.fy * s,
+                   skew=camera.skew * s, cx=(camera.cx - c0 + MASK_SHIFT_PX[0] + 0.5) * s - 0.5,
+                   cy=(camera.cy - r0 + MASK_SHIFT_PX[1] + 0.5) * s - 0.5)
+    fine = cv2.distanceTransform((~silhouette_mask(mesh, pose, crop)).astype(np.uint8), cv2.DIST_L2, 5) <= MASK_DILATION_PX * s
+    out = np.zeros(like.shape, bool)
+    out[r0:r1, c0:c1] = fine.reshape(r1 - r0, s, c1 - c0, s).mean(axis=(1, 3)) >= 0.5
+    return out
+
+
+def test_subject0_tray_masks_are_a_rendered_pose(subject0, subject0_images, tibia_runs):
+    """The tray masks are drawn the same way from a tray pose that is not published: a pose fitted to
+    the masks' own edges reproduces them at IoU >= 0.985 in every view when drawn the dataset's way
+    (measured 0.990-0.996), yet reaches only 0.96-0.98 through our pixel-centre renderer -- the
+    ceiling of an exact pose -- and it sits 0.6-1.5 px off the images in camera 1 (edge-free step
+    fit). The issue's IoU >= 0.95 thus asks for a pose within about half a pixel of that pose."""
+    cams, _, _, tib, _, _, masks = subject0
+    seen = [replace(c, cx=c.cx + MASK_SHIFT_PX[0], cy=c.cy + MASK_SHIFT_PX[1]) for c in cams]
+    ceiling = []
+    for r in tibia_runs:
+        k = r["k"]
+        mask_views = [frame_evidence(np.where(masks["tib", k, v], 230, 30).astype(np.uint8), seen[v], mask_collimation=False)
+                      for v in (0, 1)]
+        drawn = register_frame(tib, mask_views, r["pose"], options=RegistrationOptions(
+            starts="single", edge_offset_px=-MASK_DILATION_PX, polarity=-1, truncations_px=(10.0, 5.0),
+            depth_search_mm=0.0)).pose
+        like = [_iou(_dataset_style_mask(tib, drawn, c, masks["tib", k, v]), masks["tib", k, v]) for v, c in enumerate(cams)]
+        plain = [_iou(silhouette_mask(tib, drawn, c), masks["tib", k, v]) for v, c in enumerate(cams)]
+        shift = [np.round(_step_fit(subject0_images[k][v], tib, drawn, c)[1], 2) for v, c in enumerate(cams)]
+        print(f"k{k:03d} tray masks' pose: drawn like the masks IoU {np.round(like, 4)}, plain {np.round(plain, 4)} "
+              f"(ours {np.round(r['iou'], 4)}), image step shift {shift[0]} / {shift[1]} px")
+        assert min(like) >= 0.985, (k, like)
+        ceiling += plain
+    assert max(ceiling) < 0.98, ceiling  # measured 0.962-0.977
+
+
+@pytest.mark.xfail(reason="the tray masks are drawn (half-pixel shifted, ~0.6 px dilated) from an unpublished tray "
+                          "pose that is 0.6-1.5 px off the images in camera 1; even that pose reaches only 0.962-0.977 "
+                          "through a pixel-centre renderer, and the low-contrast tray has minima 0.5-1.5 px apart within "
+                          "a few % of cost; measured 6 of 11 frames >= 0.95 in both views, all >= 0.927 "
+                          "(k = 72, 96, 144, 168 camera 1, 96, 216 camera 2 at 0.928-0.949)", strict=False)
 def test_subject0_biplane_tibial_tray_strict_issue_criterion(tibia_runs):
     ious = np.array([r["iou"] for r in tibia_runs])
     assert ious.min() >= 0.95, ious
