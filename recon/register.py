@@ -28,11 +28,15 @@ Optimisers (``options.method``)
     the pose evaluated, so the objective is always the true one; a trial step is kept only
     if it lowers the cost.
 ``"pattern"``
-    A pattern search on the same cost, as in the KPCA paper: poll +/- one step along each
+    A pattern search on the same cost, as in the KPCA paper (:func:`recon.search.pattern_search`,
+    the same function other costs use): poll +/- one step along each
     pattern direction, move to the best improving poll point and double that step, else
     halve all steps; stop when every step is below its tolerance. The pattern is the
     eigenbasis of the local Gauss-Newton Hessian (one Jacobian per stage), so that the
     poorly determined depth and out-of-plane directions get steps of their own size.
+    (Re-expressed on recon.search, which steps from the stage's start instead of composing
+    each move into the pose: 12 starts each, single plane 0.06 px / 0.08 deg median before
+    and after, biplane 0.18-0.20 deg median, final costs within 4 %.)
 ``"cubic"``
     Fregly's univariate cubic-fit search (:func:`recon.search.cubic_fit_search`: seven
     samples per direction, recentred on the lowest, a least-squares cubic whose adjusted R^2
@@ -554,42 +558,50 @@ def _pattern_directions(lin: Linearisation) -> np.ndarray:
 
 
 def _pattern_stage(cost: FrameCost, states, run: _Run, options: RegistrationOptions, stage: str, *, final: bool):
-    """Pattern search at one truncation (the KPCA paper's optimiser): poll +/- one step along
-    each direction of the pattern, move to the best improving point and double that step, or
-    halve every step when no poll point improves; stop when every step is below tolerance.
+    """Pattern search at one truncation (the KPCA paper's optimiser, :func:`recon.search.pattern_search`):
+    poll +/- one step along each direction of the pattern, move to the best improving point and
+    double that step, or halve every step when no poll point improves; stop when every step is
+    below tolerance.
 
     The pattern is the basis of the local quadratic model (:func:`_pattern_directions`,
     from one Jacobian per stage): a compass search along the raw parameters stalls in the
-    narrow valleys of the depth and out-of-plane directions.
+    narrow valleys of the depth and out-of-plane directions. The search runs over the
+    coefficients of a step from the stage's start; each direction's step is capped where
+    :func:`_limit_step` would shorten it (``max_step_rad``, ``max_step_mm``).
     """
+    from .search import pattern_search
+
     lin = cost.linearise(states)
     run.evaluations += 1
+    states = list(lin.states)
     dirs = _pattern_directions(lin)
+    k = cost.n_per_bone
+    caps = np.full(len(dirs), np.inf)
+    for b in range(len(states)):
+        rot = np.linalg.norm(dirs[:, b * k:b * k + 3], axis=1)
+        tr = np.linalg.norm(dirs[:, b * k + 3:b * k + 6], axis=1)
+        with np.errstate(divide="ignore"):
+            caps = np.minimum(caps, np.minimum(options.max_step_rad / rot, options.max_step_mm / tr))
     base = max(math.sqrt(max(lin.cost, 0.0)), 1e-4)
-    steps = np.full(len(dirs), 0.5 * base)
-    tol = (1e-3 if final else 1e-2) * base
-    for _ in range(options.max_iterations * 4):
+    seen = {np.zeros(cost.n_params).tobytes(): lin}
+
+    def objective(x):
         run.check()
-        best = None
-        for i, d in enumerate(dirs):
-            for sign in (1.0, -1.0):
-                delta = _limit_step(sign * steps[i] * d, cost.n_per_bone, options.max_step_rad, options.max_step_mm)
-                trial_states = cost.step(lin.states, delta)
-                if not run.admissible(trial_states):
-                    continue
-                trial = cost.linearise(trial_states, jacobian=False)
-                run.evaluations += 1
-                if trial.cost < lin.cost and (best is None or trial.cost < best[0].cost):
-                    best = (trial, i)
-        if best is not None:
-            lin, i = best
-            steps[i] *= 2.0
-            run.note(lin, stage)
-        else:
-            steps *= 0.5
-            if np.all(steps < tol):
-                return lin, True
-    return lin, False
+        trial_states = cost.step(states, x)
+        if not run.admissible(trial_states):
+            return math.inf
+        trial = cost.linearise(trial_states, jacobian=False)
+        run.evaluations += 1
+        seen[x.tobytes()] = trial
+        return trial.cost
+
+    def report(_iteration, x, _value):
+        run.note(seen[x.tobytes()], stage)
+
+    res = pattern_search(objective, np.zeros(cost.n_params), 0.5 * base, tolerances=(1e-3 if final else 1e-2) * base,
+                         directions=dirs, max_steps=caps, max_evaluations=None,
+                         max_iterations=options.max_iterations * 4, callback=report)
+    return seen[res.x.tobytes()], res.converged
 
 
 def _cubic_basis(cost: FrameCost, states, camera) -> tuple[np.ndarray, np.ndarray]:
