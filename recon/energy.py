@@ -306,20 +306,23 @@ def register_energy(energy, init, *, method: str = "pattern", names=None, steps=
     init : the initial pose of each mesh (:class:`recon.pose.Pose`, 4x4, or
         :class:`recon.costs.BoneState`), in ``energy.meshes`` order, or a dict by bone name.
     method : "pattern" (:func:`recon.search.pattern_search`, the KPCA paper's optimiser) or
-        "cubic" (:func:`recon.search.cubic_fit_search`, Fregly's, in-plane DOFs first).
+        "cubic" (:func:`recon.search.cubic_fit_search`, Fregly's, in-plane DOFs first; its noise
+        threshold ``s_max`` defaults to 0.01 here, in the energies' dimensionless units). On the
+        synthetic knee frames the cubic fit did worse than the pattern search with the hybrid
+        energy and the DRR (these energies are rough at sub-pixel scale: the masks are
+        rasterised), ending 1-2 mm / 1-3 deg off in half of the starts.
     names : bone names (default the meshes' names).
     steps, tolerances, max_steps : per local parameter (:data:`ENERGY_DOFS`: deg about the
         camera-1 axes through the centroid, mm along them; one number, 6 (every bone) or 6 per
         bone): the initial step / sample spacing, the stopping size and the largest step.
         The depth (``z_mm``) is nearly flat in a single view: its largest step is kept small so
         that the search does not run along it.
-    directions : pattern search only: "hessian" polls, in every stage after the in-plane
-        one, along the eigenvectors of a finite-difference Hessian at the stage's start
-        (:func:`hessian_directions`, ~73 evaluations per bone), because the DOFs of a single
-        view are coupled (the energy falls along a diagonal valley that coordinate polls cannot
-        follow); "axes" (default) polls along the local parameters. Measured on the synthetic
-        knee frames: no better than "axes" for the hybrid energy and the DRR (the stages stop
-        at the same points), at ~73 more evaluations per bone and stage.
+    directions : pattern search only: "axes" (default) polls along the local parameters;
+        "hessian" polls, in every stage after the in-plane one, along the eigenvectors of a
+        finite-difference Hessian at the stage's start (:func:`hessian_directions`, ~73 more
+        evaluations per bone and stage), meant for DOFs that are coupled in one view (depth
+        with out-of-plane rotation). Measured on the synthetic knee frames it ended no better
+        than "axes" for the hybrid energy and the DRR.
     inplane_first : begin with a search of the first energy over camera 1's in-plane DOFs only
         (x, y and the rotation about the line of sight of every bone; Fregly orders his search
         the same way), so that an in-plane offset is not absorbed by out-of-plane rotation.

@@ -249,3 +249,20 @@ def test_bad_input_is_refused_clearly(flat, flat_views):
     with pytest.raises(ValueError, match="no initial pose for femur"):
         register_energy(energy, {"tibia": flat.truth[1]}, names=["femur"])
     assert isinstance(energy.evaluate(flat.truth[:1]), EnergyValue)
+
+
+def test_energy_benchmark_writes_a_report_and_a_table(tmp_path, population, capsys):
+    import json
+
+    from sessions.bench_energy import main
+
+    out = tmp_path / "bench-energy.json"
+    assert main(["--runs", "2", "--starts", "1", "--width", "160", "--height", "120", "--out", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert set(report["results"]) == {f"{e} {b}" for e in ("hybrid", "drr", "edge") for b in ("femur", "femur+tibia")}
+    assert all(r["median_ms"] > 0 and r["target_ms"] is None for r in report["results"].values())
+    assert set(report["accuracy"]) == {"hybrid", "drr", "edge"}
+    assert report["accuracy"]["drr"]["x_mm"]["median"] >= 0
+    table = capsys.readouterr().out
+    assert "hybrid femur+tibia" in table and "registration from 1 starts" in table
+
