@@ -10,11 +10,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import trimesh
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from _energy_helpers import inplane_errors, knee_scene, moved, perturbed
 from recon.camera import Camera
 from recon.costs import BoneState, CostWeights, FrameCost, frame_evidence
-from recon.energy import EnergySum, EnergyValue, FrameCostEnergy, register_energy
+from recon.energy import EnergySum, EnergyValue, FrameCostEnergy, projection_roi, register_energy
 from recon.hybrid import CondyleCollision, HybridEnergy, HybridWeights, hybrid_view
 from recon.mesh import SurfaceMesh
 from recon.pose import Pose
@@ -111,6 +113,22 @@ def test_the_neighbour_mask_leaves_out_the_other_bones_pixels():
     assert masked["E_h/a/cam1"] == pytest.approx(plain["E_h/a/cam1"])
 
 
+@settings(max_examples=30, deadline=None)
+@given(t=st.tuples(*[st.floats(-60.0, 60.0)] * 2, st.floats(500.0, 900.0)), r=st.tuples(*[st.floats(-180.0, 180.0)] * 3),
+       margin=st.integers(0, 12))
+def test_projection_roi_holds_the_whole_silhouette(t, r, margin):
+    cam = Camera(width=200, height=160, fx=1500.0, fy=1500.0, cx=99.5, cy=79.5, name="cam1")
+    box = _box((40, 24, 20), (5, -3, 2), "a")
+    pose = Pose.from_jt_euler312(*t, *r)
+    roi = projection_roi(box, BoneState(pose), cam, margin)
+    mask = silhouette_mask(box, pose, cam)
+    inside = np.zeros_like(mask)
+    if not roi.empty:
+        inside[roi.slices] = True
+    assert not (mask & ~inside).any()
+    assert 0 <= roi.x0 and 0 <= roi.y0 and roi.x0 + roi.width <= cam.width and roi.y0 + roi.height <= cam.height
+
+
 # -- collision (eq. 18, Algorithm 2) --------------------------------------------------------------
 def _along_tibia(scene, femur_state, mm):
     """The femur moved by ``mm`` along the tibia's long axis (world frame)."""
@@ -140,6 +158,22 @@ def test_collision_is_zero_for_the_seated_knee_and_set_when_the_femur_is_pushed_
     aside = BoneState(Pose.from_rt(pushed.pose.rotation, pushed.pose.translation_mm + [0.0, 0.0, 150.0]))
     far = col.test(aside, tib)
     assert far.n_tested == 0 and not far.collided
+
+
+@settings(max_examples=25, deadline=None)
+@given(t=st.tuples(*[st.floats(-300.0, 300.0)] * 3), r=st.tuples(*[st.floats(-180.0, 180.0)] * 3),
+       push=st.sampled_from([-6.0, -7.0, 2.0]))
+def test_collision_test_does_not_depend_on_where_the_knee_is(flat, t, r, push):
+    """Algorithm 2 compares heights in the tibia's frame: moving the whole knee changes nothing."""
+    col = CondyleCollision.from_knee(flat.knee, tibia=flat.shank)
+    fem = _along_tibia(flat, flat.truth[0], push)
+    tib = flat.truth[1]
+    g = Pose.from_jt_euler312(*t, *r)
+    a = col.test(fem, tib)
+    b = col.test(BoneState(g @ fem.pose), BoneState(g @ tib.pose))
+    assert (a.collided, a.n_tested, a.n_colliding) == (b.collided, b.n_tested, b.n_colliding)
+    assert a.max_depth_mm == pytest.approx(b.max_depth_mm, abs=1e-6)
+    assert a.collided == (push < 0)
 
 
 def test_collision_term_of_the_hybrid_energy(flat, flat_views):
