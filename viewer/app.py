@@ -471,11 +471,19 @@ class FluorokinApp:
                                                "from a cubic spline through the seeded frames")
         self.g_optimise = gui.add_button("Optimise this frame", color="green")
         self.g_track = gui.add_button_group("Track", ("◀ backward", "forward ▶"))
+        from sessions.reconstruction import SHAPE_METHODS
+
+        self.g_shape_method = gui.add_dropdown("Shape model", SHAPE_METHODS, initial_value=SHAPE_METHODS[0],
+                                               hint="pca: linear PCA; kpca: Gaussian kernel PCA with pre-images")
+        self.g_reconstruct = gui.add_button("Reconstruct shape",
+                                            hint="shape and pose of the ticked bones from every accepted frame; the "
+                                                 "meshes are stored in the study (Review: distance map)")
         self.g_cancel = gui.add_button("Cancel", color="red", disabled=True)
         self.g_progress = gui.add_progress_bar(0.0, animated=False)
         self.g_run_info = gui.add_markdown("idle")
         self.g_optimise.on_click(lambda e: self.start_run("frame", e.client))
         self.g_track.on_click(lambda e: self.start_run("backward" if "backward" in e.target.value else "forward", e.client))
+        self.g_reconstruct.on_click(lambda e: self.start_run("shape", e.client))
         self.g_cancel.on_click(lambda _e: self.cancel_run())
 
     def _build_contour_tab(self, gui) -> None:
@@ -496,13 +504,20 @@ class FluorokinApp:
 
     def _build_review_tab(self, gui) -> None:
         self.g_dist_bone = gui.add_dropdown("Distance map of", tuple(self.bones), initial_value=self.bones[0])
+        self.g_dist_shape = gui.add_dropdown("shape", tuple(self._shape_choices(self.bones[0])),
+                                             hint="the study's model, or a stored (reconstructed) mesh")
         self.g_dist_ref = gui.add_dropdown("against", tuple(self._reference_choices(self.bones[0])) or ("none",))
+        self.g_dist_superimpose = gui.add_checkbox(
+            "superimpose", True, hint="rigid superimposition on corresponding vertices first (KPCA paper eq. 19), "
+                                      "when both meshes are in the SSM's vertex order; off: as placed in the model frame")
         self.g_dist_show = gui.add_button("Show distance map")
         self.g_dist_hide = gui.add_button("Hide distance map")
         self.g_dist_bar = gui.add_html("")
         self.g_dist_stats = gui.add_markdown("")
         self.g_dist_bone.on_update(lambda _e: self._refresh_reference_choices())
-        self.g_dist_show.on_click(lambda e: self.show_distance_map(self.g_dist_bone.value, self.g_dist_ref.value, e.client))
+        self.g_dist_show.on_click(lambda e: self.show_distance_map(self.g_dist_bone.value, self.g_dist_ref.value, e.client,
+                                                                   shape=self.g_dist_shape.value,
+                                                                   superimpose=self.g_dist_superimpose.value))
         self.g_dist_hide.on_click(lambda _e: self.hide_distance_map(self.g_dist_bone.value))
         gui.add_markdown("**Kinematics** (Grood & Suntay; accepted frames marked)")
         self.g_plots_refresh = gui.add_button("Refresh plots")
@@ -1036,7 +1051,8 @@ class FluorokinApp:
         self.g_cancel.disabled = enabled
 
     def start_run(self, kind: str, client=None) -> RunState | None:
-        """Start "frame" (optimise this frame), "forward" or "backward" (track) in a worker thread."""
+        """Start "frame" (optimise this frame), "forward" / "backward" (track) or "shape" (reconstruct
+        the ticked bones' shape from the accepted frames) in a worker thread."""
         bones = [b for b in self.bones if self.g_opt_bones[b].value][:2]
         if not bones:
             self._notify(client, "Nothing to optimise", "tick one or two bones to optimise", error=True)
@@ -1050,6 +1066,16 @@ class FluorokinApp:
                 frames = list(range(frame + 1, self.n_frames))
             elif kind == "backward":
                 frames = list(range(frame - 1, -1, -1))
+            elif kind == "shape":
+                with self.db:
+                    accepted = [set(self.study.accepted_frames(b)) for b in bones]
+                frames = sorted(set.intersection(*accepted))
+                if not frames:
+                    self._notify(client, "No accepted frames", f"accept frames of {' and '.join(bones)} first: only "
+                                 "accepted frames feed shape reconstruction", error=True)
+                    return None
+                frame = frames[0]  # shape iterations stream the first accepted frame's poses
+                self.frame = frame
             else:
                 frames = [frame]
             if not frames:
@@ -1106,6 +1132,8 @@ class FluorokinApp:
                 run.score_after = self.edge_score(run.frame, result.poses, run.bones)
                 self._store_result(run.frame, result, used)
                 run.frames_done = 1
+            elif run.kind == "shape":
+                self._reconstruct(run, frames)
             else:
                 self._track(run, frames, meshes)
             run.outcome = "done"
@@ -1118,6 +1146,24 @@ class FluorokinApp:
         finally:
             run.finished_at = time.perf_counter()
             self._finish_run(run)
+
+    def _reconstruct(self, run: RunState, frames: list[int]) -> None:
+        """Shape + pose of the run's bones over the accepted frames (:func:`sessions.reconstruction.reconstruct_study`).
+
+        The accepted poses were registered with the current models, so the engine starts from
+        them (no first pose-only pass); its iterations stream the first accepted frame's poses.
+        The meshes are stored only when the whole run finished (a cancel stores nothing).
+        """
+        from sessions.reconstruction import reconstruct_study
+
+        def evidence(camera: str, frame: int):
+            return self.evidence(camera, frame, run.bones)
+
+        run.result = reconstruct_study(self.study, run.bones, str(self.g_shape_method.value), evidence=evidence,
+                                       callback=self._progress_callback(run), cancel=run.cancel, who=self.user,
+                                       stage1=False, lock=self.db)
+        run.frames_done = len(frames)
+        self._refresh_reference_choices()
 
     def _track(self, run: RunState, frames: list[int], meshes: dict) -> None:
         """Track from the shown frame's poses (an anchor: not re-registered) through ``frames``, via
@@ -1185,7 +1231,11 @@ class FluorokinApp:
         self.g_progress.value = 100.0 if run.outcome == "done" else 0.0
         elapsed = run.finished_at - run.started
         text = f"**{run.outcome}** ({run.kind}, {elapsed:.1f} s, {run.reports} iterations, {run.pushed} updates pushed)"
-        if run.result is not None and run.outcome == "done":
+        if run.kind == "shape" and run.outcome == "done":
+            rec = run.result
+            text += (f" · {len(rec.frames)} accepted frames · final cost {rec.result.cost:.4g} · stored "
+                     + ", ".join(f"{b} mesh #{m}" for b, m in rec.mesh_ids.items()))
+        elif run.result is not None and run.outcome == "done":
             text += f" · final cost {run.result.cost:.4g}"
             if run.score_before is not None:
                 text += f" · edge distance {run.score_before:.2f} → {run.score_after:.2f} px"
@@ -1221,10 +1271,18 @@ class FluorokinApp:
             out += [f"mesh #{m['id']} ({m['role']})" for m in self.study.meshes(bone)]
         return out
 
+    def _shape_choices(self, bone: str) -> list[str]:
+        with self.db:
+            return ["model"] + [f"mesh #{m['id']} ({m['role']})" for m in self.study.meshes(bone)]
+
     def _refresh_reference_choices(self) -> None:
-        choices = self._reference_choices(self.g_dist_bone.value) or ["none"]
+        bone = self.g_dist_bone.value
+        choices = self._reference_choices(bone) or ["none"]
         self.g_dist_ref.options = tuple(choices)
         self.g_dist_ref.value = choices[0]
+        shapes = self._shape_choices(bone)
+        self.g_dist_shape.options = tuple(shapes)
+        self.g_dist_shape.value = shapes[-1]  # the newest reconstruction, else the model
 
     def _reference_mesh(self, bone: str, choice: str):
         from sessions.models import load_mesh
@@ -1239,27 +1297,38 @@ class FluorokinApp:
                 return load_mesh(self.study.folder / rows[0]["path"], kind="other")
         return None
 
-    def distance_map(self, bone: str, choice: str) -> dict | None:
-        """Signed distance (mm, + outside) of every model vertex to the reference surface; stats."""
+    def distance_map(self, bone: str, choice: str, shape: str = "model", superimpose: bool = False) -> dict | None:
+        """Signed distance (mm, + outside) of every vertex of ``shape`` (the model, or a stored mesh
+        "mesh #id ...") to the reference surface ``choice``; stats. ``superimpose``: when both
+        meshes have the same vertex count (SSM order), first the rigid superimposition on
+        corresponding vertices (eq. 19's), so that the map shows shape, not placement."""
+        from recon.shape_data import apply_transform, similarity_transform
         from recon.surface_distance import point_to_surface
 
         ref = self._reference_mesh(bone, choice)
-        if ref is None:
+        mesh = self.meshes[bone] if shape == "model" else self._reference_mesh(bone, shape)
+        if ref is None or mesh is None:
             return None
-        d = point_to_surface(self.meshes[bone].vertices, ref.vertices, ref.faces)
+        vertices = mesh.vertices
+        superimposed = bool(superimpose) and len(vertices) == len(ref.vertices)
+        if superimposed:
+            vertices = apply_transform(similarity_transform(vertices, ref.vertices), vertices)
+        d = point_to_surface(vertices, ref.vertices, ref.faces)
         a = np.abs(d)
         return {"values": d, "min": float(d.min()), "mean": float(a.mean()), "max": float(d.max()),
-                "rms": float(np.sqrt(np.mean(d ** 2))), "reference": choice}
+                "rms": float(np.sqrt(np.mean(d ** 2))), "reference": choice, "shape": shape,
+                "superimposed": superimposed, "mesh": mesh}
 
-    def show_distance_map(self, bone: str, choice: str, client=None) -> dict | None:
+    def show_distance_map(self, bone: str, choice: str, client=None, *, shape: str = "model",
+                          superimpose: bool = False) -> dict | None:
         import trimesh
 
-        dm = self.distance_map(bone, choice)
+        dm = self.distance_map(bone, choice, shape, superimpose)
         if dm is None:
             self._notify(client, "No reference", f"{bone} has no reference mesh to compare with", error=True)
             return None
         colours, limit = diverging_colours(dm["values"])
-        mesh = self.meshes[bone]
+        mesh = dm.pop("mesh")  # drawn where the model is (same model frame), coloured by its distances
         tm = trimesh.Trimesh(mesh.vertices - self.centres[bone], mesh.faces, process=False)
         tm.visual.vertex_colors = np.c_[colours, np.full(len(colours), 255, np.uint8)]
         if bone in self.distance_handles:
@@ -1269,7 +1338,8 @@ class FluorokinApp:
         dm["limit"] = limit
         self._distance[bone] = dm
         self._update_visibility()
-        self.g_dist_bar.content = colour_bar_html(limit, f"{bone} model vs {choice}: signed distance (mm, + outside)")
+        how = ", superimposed" if dm["superimposed"] else ""
+        self.g_dist_bar.content = colour_bar_html(limit, f"{bone} {shape} vs {choice}{how}: signed distance (mm, + outside)")
         self.g_dist_stats.content = (f"min **{dm['min']:.2f}** · mean |d| **{dm['mean']:.2f}** · max **{dm['max']:.2f}** mm "
                                      f"· rms {dm['rms']:.2f} mm · {len(dm['values'])} vertices")
         return dm
