@@ -335,3 +335,43 @@ def test_uploads_are_type_checked_and_a_pose_file_imports_seeds(app, page, shot,
     assert set(status["seeded"].nonzero()[0]) >= frames_with_seed and status["seeded"].sum() >= len(frames_with_seed)
     assert app.study.history(limit=1)[0].action.startswith("import seed poses femur")
     shot()
+
+
+def test_reconstruct_shape_from_the_accepted_frames_streams_and_stores_the_meshes(app, page, shot):
+    """Reconstruct shape: accepted frames only feed it; the run streams; the meshes land in the study
+    and the review tab maps the reconstruction against the subject's true bone."""
+    frames = (1, 3, 5)
+    with app.db:  # the analyst's earlier work: poses optimised and accepted on a few frames
+        for bone in ("femur", "tibia"):
+            app.study.save_poses(bone, {f: app.study.pose(f, bone, "reference").pose for f in frames}, "optimised",
+                                 source="browser-test")
+            app.study.accept(frames, bone, who="browser-test")
+    accepted = sorted(set(app.study.accepted_frames("femur")) & set(app.study.accepted_frames("tibia")))
+    meshes_before = len(app.study.meshes())
+    open_tab(page, "Optimise")
+    _button(page, "Reconstruct shape").click()
+    run = wait_until(lambda: app.run, 10, interval=0.01, what="the reconstruction to start")
+    assert run.kind == "shape" and app.frame == accepted[0]
+    done = app.wait_for_run(600)
+    assert done.outcome == "done", done.message
+    assert done.reports > 1 and done.pushed >= 1            # iterations were streamed to the browser
+    assert done.result.frames == accepted
+    stored = app.study.meshes()
+    assert len(stored) == meshes_before + 2 and {m["bone"] for m in stored[-2:]} == {"femur", "tibia"}
+    results = app.study.shape_results("femur")
+    assert results[-1]["method"] == "pca" and results[-1]["frames"] == accepted and results[-1]["who"] == "browser-test"
+    page.get_by_text("stored femur mesh").first.wait_for(timeout=10_000)
+    shot()
+    open_tab(page, "Review")
+    app.g_dist_bone.value = "femur"
+    app._refresh_reference_choices()
+    femur_mesh = [m for m in stored if m["bone"] == "femur"][-1]
+    assert app.g_dist_shape.value == f"mesh #{femur_mesh['id']} (reconstructed)"  # the newest reconstruction
+    page.wait_for_timeout(300)
+    _button(page, "Show distance map").click()
+    wait_until(lambda: app._distance.get("femur", {}).get("shape", "").startswith("mesh #"), 20,
+               what="the reconstruction's distance map")
+    dm = app._distance["femur"]
+    assert dm["superimposed"] and 0 < dm["rms"] < 10 and dm["reference"] == "truth"
+    page.get_by_text("superimposed").first.wait_for(timeout=10_000)
+    shot("distance-map")
