@@ -26,7 +26,8 @@ optimiser) by uniform +/- 3 mm in x and y, +/- 20 mm in z (camera 1's line of si
 +/- 4 deg about each camera axis through the bone's anatomical origin (Fregly's pose
 parameters; about the centroid of a whole femur, 4 deg would swing the knee end by ~15 mm)
 (:func:`recon.accuracy.perturbed_pose`). Optimisers other than ``lm``/``auto`` (pattern
-search, 20-50x more cost evaluations) run on the first ``slow_images`` images of each set.
+search and the cubic-fit search need 20-100x more cost evaluations) run on the first
+``slow_images`` (default 3) images of each set.
 
 Errors (:func:`recon.accuracy.pose_errors`) are those of the bone's anatomical origin
 (femur: epicondyle midpoint; tibia: plateau centre) and of its orientation, in Fregly's
@@ -240,6 +241,7 @@ def _summary(records: list[dict]) -> dict:
         "median_ms_per_evaluation": float(np.median(1e3 * secs / evals)) if len(secs) else None,
         "median_evaluations": float(np.median(evals)) if len(evals) else None,
         "gross": int(sum(r["gross"] for r in records)),
+        "gross_kept_starts": [r["best_start"] for r in records if r["gross"]],
         "flags": flags,
         "scale_mean": float(np.mean(scales)) if scales else None,
         "scale_sd": float(np.std(scales, ddof=1)) if len(scales) > 1 else None,
@@ -343,6 +345,8 @@ def _accuracy(subjects, set_no: str, cams, images: int, methods, slow_images: in
                 res, secs = _register(sub.models[b], b, evs, starts[b], opts)
                 out[m][b].append({**_record(res, sub.models[b], b, poses[b], secs), "image": k,
                                   "subject": sub.index})
+        if (k + 1) % 5 == 0:
+            say(f"  set {set_no}, {len(cams)} view(s): {k + 1}/{images} images, {time.perf_counter() - t_set:.0f} s")
     say(f"set {set_no} ({len(cams)} view{'s' if len(cams) > 1 else ''}): {images} images in "
         f"{time.perf_counter() - t_set:.0f} s")
     return out, kept
@@ -576,7 +580,7 @@ def _parse_list(value, allowed, what):
 
 
 def bench_pose(images: int = 30, *, sets=None, methods=None, views=None, runs: int = 20, track_frames: int = 120,
-               slow_images: int = 10, calibration_images: int = 10, subjects=DEFAULT_SUBJECTS, seed: int = 0,
+               slow_images: int = 3, calibration_images: int = 10, subjects=DEFAULT_SUBJECTS, seed: int = 0,
                edge_bias: bool = True,
                speed: bool = True, populations: dict | None = None, echo=None) -> dict:
     """Run the benchmark (see the module notes); returns a JSON-ready report.

@@ -273,8 +273,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--methods", help="pose: optimisers, e.g. lm,pattern (default all)")
     p.add_argument("--views", help="pose: 1, 2 or 1,2 (default 1,2)")
     p.add_argument("--track-frames", type=int, default=120, help="pose: frames of the tracked deep knee bend (0: skip)")
-    p.add_argument("--slow-images", type=int, default=10,
-                   help="pose: images per set for optimisers other than lm/auto (default 10)")
+    p.add_argument("--slow-images", type=int, default=3,
+                   help="pose: images per set for optimisers other than lm/auto (default 3)")
     p.add_argument("--calibration-images", type=int, default=10,
                    help="pose: images per modality for the edge-offset calibration (default 10)")
     p.add_argument("--out", help="JSON report path (default: bench-WHAT.json)")
