@@ -89,7 +89,7 @@ from .pose import Pose
 from .render import occluding_contour, silhouette_mask
 
 __all__ = [
-    "FrameEvidence", "frame_evidence", "BoneState", "apply_step", "model_centre",
+    "FrameEvidence", "frame_evidence", "evidence_level", "BoneState", "apply_step", "model_centre",
     "contour_points_model", "contour_sample", "ContourSample", "CONTOURS", "project_with_jacobian", "edge_distance_residuals", "edge_line_residuals", "edge_polarity", "matched_residuals",
     "CollisionPenalty", "CostWeights", "FrameCost", "Linearisation", "DEFAULT_TRUNCATIONS_PX",
 ]
@@ -141,12 +141,14 @@ class FrameEvidence:
     edge_index: np.ndarray | None = None
 
     @classmethod
-    def from_edges(cls, edges, camera: Camera, *, ignore_mask=None, gradient=None,
+    def from_edges(cls, edges, camera: Camera, *, ignore_mask=None, gradient=None, subpixel=None,
                    truncations_px: Sequence[float] = DEFAULT_TRUNCATIONS_PX) -> "FrameEvidence":
         """Evidence from a ready edge map (bool, ``(camera.height, camera.width)``).
 
         ``gradient``: optional ``(g_col, g_row)`` float images of the (smoothed) image gradient;
         with it the edges get sub-pixel positions and normals (the "line" edge model).
+        ``subpixel``: instead, ready ``(positions (K, 2), normals (K, 2))`` of the K edge pixels
+        in ``np.nonzero(edges)`` order (after the ignore mask), e.g. pooled for a pyramid level.
         """
         edges = np.ascontiguousarray(edges, dtype=bool)
         _check_shape(edges.shape, camera, "edge map")
@@ -167,6 +169,11 @@ class FrameEvidence:
             _check_shape(gx.shape, camera, "gradient image")
             _check_shape(gy.shape, camera, "gradient image")
             sub, normals = _subpixel_edges(points, gx, gy)
+        elif subpixel is not None:
+            sub = np.ascontiguousarray(subpixel[0], dtype=np.float64).reshape(-1, 2)
+            normals = np.ascontiguousarray(subpixel[1], dtype=np.float64).reshape(-1, 2)
+            if len(sub) != len(points) or len(normals) != len(points):
+                raise ValueError(f"camera {camera.name!r}: {len(sub)} sub-pixel edges for {len(points)} edge pixels")
         arrays = [edges, dist, nearest, points, index, *maps.values()]
         arrays += [a for a in (sub, normals) if a is not None]
         for a in arrays:
@@ -316,6 +323,43 @@ def frame_evidence(
     gy = cv2.Sobel(smooth, cv2.CV_32F, 0, 1, ksize=3, borderType=cv2.BORDER_REPLICATE)
     return FrameEvidence.from_edges(edges, camera, ignore_mask=ignore, gradient=(gx, gy),
                                     truncations_px=truncations_px)
+
+
+def evidence_level(evidence: FrameEvidence, level: int) -> FrameEvidence:
+    """``evidence`` at pyramid level ``level`` (half the resolution per level; 0: itself).
+
+    The edges are pooled from the full-resolution ones (:func:`recon.features.pool_edges`,
+    "area" convention: level-``l`` pixel centre ``u_l = (u_0 + 0.5) / 2^l - 0.5``), with their
+    sub-pixel positions and normals, and the camera is the same camera seen through the
+    pooled image (cropped to whole blocks, then :meth:`recon.camera.Camera.with_image_size`),
+    so that a world point projects at level ``l`` exactly where its level-0 projection maps to.
+    Distances in pixels are ``2^-l`` of the level-0 ones. Cached on the evidence.
+    """
+    level = int(level)
+    if level == 0:
+        return evidence
+    cache = evidence.__dict__.setdefault("_levels", {})
+    hit = cache.get(level)
+    if hit is not None:
+        return hit
+    f = 1 << level
+    cam = evidence.camera
+    w, h = cam.width // f, cam.height // f
+    crop = replace(cam, width=w * f, height=h * f)
+    camera = crop.with_image_size(w, h)
+    edges, sub, normals, ignore = F.pool_edges(evidence.edges, level, subpixel_px=evidence.edge_subpixel_px,
+                                              normals=evidence.edge_normals, ignore_mask=evidence.ignore_mask)
+    if ignore is not None:
+        rows, cols = np.nonzero(edges)
+        keep = ~ignore[rows, cols]
+        edges = edges & ~ignore
+        if sub is not None:
+            sub, normals = sub[keep], normals[keep]
+    truncations = tuple(sorted({t / f for t in evidence.distance_maps}))
+    out = FrameEvidence.from_edges(edges, camera, ignore_mask=ignore, truncations_px=truncations or DEFAULT_TRUNCATIONS_PX,
+                                   subpixel=None if sub is None else (sub, normals))
+    cache[level] = out
+    return out
 
 
 # ---------------------------------------------------------------------------------------------

@@ -79,6 +79,7 @@ __all__ = [
     "apply_ignore_mask",
     "image_pyramid",
     "pyramid_points",
+    "pool_edges",
 ]
 
 #: Zhang et al.'s bank idea with thresholds spanning weak to strong edges (8-bit units,
@@ -891,3 +892,61 @@ def pyramid_points(points_px, from_level: int, to_level: int, *, method: str = "
     if method == "area":
         return (p + 0.5) * s - 0.5
     raise ValueError(f"method must be 'gaussian' or 'area', got {method!r}")
+
+
+def pool_edges(edges, level: int, *, subpixel_px=None, normals=None, ignore_mask=None):
+    """An edge map at pyramid ``level`` of the "area" convention, pooled from the level-0 map.
+
+    Level-``l`` pixel ``(r, c)`` covers level-0 pixels ``2^l r .. 2^l (r + 1) - 1`` (likewise
+    columns), so ``u_l = (u_0 + 0.5) / 2^l - 0.5`` (:func:`pyramid_points` with ``"area"``);
+    the last rows/columns that do not fill a block are dropped (size ``(H >> l, W >> l)``).
+    A level-``l`` pixel is an edge when any level-0 pixel of its block is one. Optionally:
+
+    ``subpixel_px`` (K, 2) ``(col, row)`` sub-pixel positions of the level-0 edge pixels in
+    ``np.nonzero(edges)`` (row-major) order: each pooled edge gets the mean of its block's
+    positions, mapped to level ``l``; ``normals`` (K, 2) unit gradient directions: each pooled
+    edge gets the normalised sum of its block's (an edge whose normals cancel keeps the first
+    one); ``ignore_mask`` (H, W) bool: a pooled pixel is ignored when more than half of its
+    block is.
+
+    Returns ``(edges_l, subpixel_l or None, normals_l or None, ignore_l or None)`` with the
+    pooled arrays in ``np.nonzero(edges_l)`` order. Used for the coarse-to-fine pyramid of
+    :func:`recon.register.register_frame` (evidence at half / quarter resolution derived from
+    the full-resolution edges, so the same edges serve every level).
+    """
+    e = np.asarray(edges, dtype=bool)
+    if level < 0:
+        raise ValueError("level must be >= 0")
+    f = 1 << int(level)
+    h, w = e.shape[0] // f, e.shape[1] // f
+    if h < 1 or w < 1:
+        raise ValueError(f"a {e.shape[1]}x{e.shape[0]} edge map is too small for pyramid level {level}")
+    e = e[: h * f, : w * f]
+    pooled = e.reshape(h, f, w, f).any(axis=(1, 3))
+    ignore_l = None
+    if ignore_mask is not None:
+        m = np.asarray(ignore_mask, dtype=bool)[: h * f, : w * f]
+        ignore_l = m.reshape(h, f, w, f).mean(axis=(1, 3)) > 0.5
+    sub_l = nrm_l = None
+    if subpixel_px is not None or normals is not None:
+        rows, cols = np.nonzero(np.asarray(edges, dtype=bool))
+        keep = (rows < h * f) & (cols < w * f)
+        cell = (rows[keep] // f) * w + (cols[keep] // f)
+        order_rows, order_cols = np.nonzero(pooled)
+        slot = np.full(h * w, -1, np.int64)
+        slot[order_rows * w + order_cols] = np.arange(len(order_rows))
+        idx = slot[cell]
+        n_out = len(order_rows)
+        if subpixel_px is not None:
+            sp = np.asarray(subpixel_px, dtype=np.float64)[keep]
+            count = np.bincount(idx, minlength=n_out).astype(np.float64)
+            mean = np.stack([np.bincount(idx, sp[:, j], minlength=n_out) for j in range(2)], axis=1) / count[:, None]
+            sub_l = (mean + 0.5) / f - 0.5
+        if normals is not None:
+            nr = np.asarray(normals, dtype=np.float64)[keep]
+            total = np.stack([np.bincount(idx, nr[:, j], minlength=n_out) for j in range(2)], axis=1)
+            norm = np.linalg.norm(total, axis=1)
+            first = np.full(n_out, -1, np.int64)
+            first[idx[::-1]] = np.arange(len(idx))[::-1]
+            nrm_l = np.where(norm[:, None] > 1e-9, total / np.maximum(norm, 1e-300)[:, None], nr[first])
+    return pooled, sub_l, nrm_l, ignore_l

@@ -55,6 +55,17 @@ Optimisers (``options.method``)
     ``"lm"``; when LM did not converge, a pattern search is run from its result and the
     lower cost kept.
 
+Image pyramid (``options.pyramid_levels``)
+-----------------------------------------
+With ``pyramid_levels = L > 0`` the coarse truncation stages run on the frame's edges pooled
+to half / quarter ... resolution (:func:`recon.costs.evidence_level`: the same edges with their
+sub-pixel positions, a camera seen through the pooled image) with the truncation and the
+edge offset in that level's pixels: stage ``tau`` runs at level
+``min(L, floor(log2(tau / tau_final)))`` (:func:`pyramid_level`), so (20, 10, 5) px with L = 2
+is 5 px at quarter, half and full resolution; the contour samples keep their spacing in the
+level's pixels (2^-l as many points). The final stage and every reported cost are at full
+resolution. See ``pyramid_levels`` for the measured effect and the default.
+
 Starts (``options.starts``)
 ---------------------------
 ``"auto"``: the given start, then from its result four out-of-plane tilts
@@ -106,7 +117,7 @@ from scipy.spatial.transform import Rotation
 
 from .costs import (
     DEFAULT_TRUNCATIONS_PX, BoneState, CollisionPenalty, CostWeights, FrameCost, FrameEvidence, Linearisation,
-    contour_sample, edge_polarity, model_centre, project_with_jacobian, visible_fraction,
+    contour_sample, edge_polarity, evidence_level, model_centre, project_with_jacobian, visible_fraction,
 )
 from .features import sample_map
 from .mesh import SurfaceMesh
@@ -115,7 +126,7 @@ from .progress import Cancelled, CancelToken, Progress, ProgressCallback
 
 __all__ = [
     "RegistrationOptions", "RegistrationResult", "StartRecord", "register_frame", "mirror_states",
-    "perturbed_states", "tilted_states", "grid64_states", "METHODS",
+    "perturbed_states", "tilted_states", "grid64_states", "pyramid_level", "METHODS",
 ]
 
 METHODS = ("auto", "lm", "cubic", "pattern")
@@ -177,6 +188,8 @@ class RegistrationOptions:
     cubic_passes : method "cubic", "hessian" directions: passes per truncation stage, each
         with directions recomputed at the previous pass's result (stops early when a pass
         gains less than the relative tolerance).
+    pyramid_levels : coarse-to-fine image pyramid: the coarse truncation stages run on edges
+        pooled to 2^-l resolution, l <= pyramid_levels (see the module notes); 0 = off.
     """
 
     method: str = "auto"
@@ -212,6 +225,7 @@ class RegistrationOptions:
     cubic_directions: str = "hessian"
     cubic_noise_px2: float = 1.0
     cubic_passes: int = 3
+    pyramid_levels: int = 0
     cubic_r2_min: float = 0.99
 
     def __post_init__(self):
@@ -226,6 +240,8 @@ class RegistrationOptions:
             raise ValueError("the number of extra starts must be >= 0")
         if not self.spacing_px > 0:
             raise ValueError("the contour sample spacing must be positive")
+        if int(self.pyramid_levels) < 0:
+            raise ValueError(f"pyramid_levels must be >= 0, got {self.pyramid_levels}")
         if self.cubic_directions not in ("hessian", "pose"):
             raise ValueError(f"unknown cubic_directions {self.cubic_directions!r} (hessian or pose)")
 
@@ -847,18 +863,29 @@ def register_frame(
     collision = None
     if len(mesh_list) == 2 and options.weights.collision > 0:
         collision = CollisionPenalty(mesh_list[0], mesh_list[1], tolerance_mm=options.collision_tolerance_mm)
-    base = FrameCost(mesh_list, views, truncations[0], weights=options.weights,
-                     spacing_px=options.spacing_px, fit_scale=options.fit_scale, collision=collision,
-                     contour=options.contour, edge_offset_px=options.edge_offset_px,
-                     edge_model=options.edge_model, polarity=_polarities(mesh_list, states0, views, options),
-                     occlusion=options.occlusion, outside_view=options.outside_view)
+    polarity = _polarities(mesh_list, states0, views, options)
+    final_tau = truncations[-1]
+
+    def frame_cost(level: int, tau: float) -> FrameCost:
+        f = float(1 << level)
+        return FrameCost(mesh_list, [evidence_level(v, level) for v in views], tau / f, weights=options.weights,
+                         spacing_px=options.spacing_px, fit_scale=options.fit_scale, collision=collision,
+                         contour=options.contour, edge_offset_px=options.edge_offset_px / f,
+                         edge_model=options.edge_model, polarity=polarity,
+                         occlusion=options.occlusion, outside_view=options.outside_view)
+
     all_taus = sorted({float(t) for t in (*truncations, *options.refine_truncations_px)}, reverse=True)
-    costs = {tau: base.with_truncation(tau) for tau in all_taus}
+    bases: dict = {}
+    costs = {}
+    for tau in all_taus:
+        level = pyramid_level(tau, final_tau, options.pyramid_levels, min(v.camera.width for v in views))
+        if level not in bases:
+            bases[level] = frame_cost(level, tau)
+        costs[tau] = bases[level].with_truncation(tau / float(1 << level))
     if options.coarse_edge_model is not None:
         for tau in all_taus:
             if tau > truncations[-1]:
                 costs[tau].edge_model = options.coarse_edge_model
-    final_tau = truncations[-1]
     refine = tuple(options.refine_truncations_px)
     if float(refine[-1]) != final_tau:
         refine = (*refine, final_tau)
@@ -956,6 +983,20 @@ def register_frame(
     result = _finish(lin, costs[final_tau], names, mesh_list, views, options, run, records, best, converged,
                      flags, time.perf_counter() - t0)
     return result
+
+
+def pyramid_level(truncation_px: float, final_truncation_px: float, levels: int, width_px: int = 1 << 30) -> int:
+    """The image pyramid level a truncation stage runs at: the coarsest level (at most ``levels``)
+    at which the stage's truncation is still at least the final stage's in that level's pixels,
+    ``floor(log2(tau / tau_final))``, so that (20, 10, 5) px with 2 levels runs at quarter,
+    half and full resolution, each with a 5 px truncation in its own pixels. Never so coarse
+    that the image is narrower than 64 px."""
+    if levels <= 0 or truncation_px <= final_truncation_px:
+        return 0
+    level = int(math.floor(math.log2(truncation_px / final_truncation_px) + 1e-9))
+    while level > 0 and (width_px >> level) < 64:
+        level -= 1
+    return max(0, min(int(levels), level))
 
 
 def _polarities(meshes, states, views, options) -> list[int]:
