@@ -80,7 +80,7 @@ from .progress import Cancelled, CancelToken, Progress, ProgressCallback
 from .shape_data import apply_transform, similarity_transform
 
 __all__ = [
-    "ShapeModel", "coupled_population", "pca_shape_model", "kpca_shape_model", "model_frame_transform", "ReconstructionOptions",
+    "ShapeModel", "template_model", "coupled_population", "pca_shape_model", "kpca_shape_model", "model_frame_transform", "ReconstructionOptions",
     "ReconstructionResult", "reconstruct_sequence", "STRATEGIES", "SHAPE_OPTIMISERS",
 ]
 
@@ -153,6 +153,19 @@ def model_frame_transform(shape_mean, model_vertices) -> np.ndarray:
         raise ValueError(f"the shape model has {len(a)} vertices but the bone model has {len(b)}: "
                          "they must be in the same vertex order (an SSM mesh)")
     return similarity_transform(a, b, scaling=False)
+
+
+def template_model(template: SurfaceMesh, *, n_output: int | None = None, output_faces=None) -> ShapeModel:
+    """A fixed template (no shape parameters): Karade's template deformation starts from one."""
+    v = np.asarray(template.vertices, float)
+
+    def vertices(z):
+        return v
+
+    def jacobian(z):
+        return np.zeros((len(v), 3, 0))
+
+    return ShapeModel(template.name, "template", template, np.zeros(0), vertices, jacobian, n_output, output_faces)
 
 
 def coupled_population(main, *attached):

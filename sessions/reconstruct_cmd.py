@@ -119,10 +119,14 @@ def _check_out(out: Path) -> None:
 def shape_models_for(populations: dict, bones, method: str, model_meshes: dict, *, components: int = 10,
                      sigma_mm: float = 200.0, exclude_subject=None) -> tuple[dict, dict]:
     """``({bone: recon.reconstruct.ShapeModel}, info)`` trained on the documented split (a synthetic
-    subject moved out of training), placed in each bone's model frame (the study's model)."""
+    subject moved out of training), placed in each bone's model frame (the study's model).
+    ``method``: "pca", "kpca" or "template" (the population mean alone, no parameters)."""
     from recon.kpca import KernelPCA
-    from recon.reconstruct import coupled_population, kpca_shape_model, model_frame_transform, pca_shape_model
-    from recon.shape_data import HeldOutSplit, held_out_split, training_set
+    from recon.mesh import SurfaceMesh
+    from recon.reconstruct import (
+        coupled_population, kpca_shape_model, model_frame_transform, pca_shape_model, template_model,
+    )
+    from recon.shape_data import HeldOutSplit, apply_transform, held_out_split, training_set
     from recon.ssm import PCAModel
 
     models, info = {}, {}
@@ -130,17 +134,23 @@ def shape_models_for(populations: dict, bones, method: str, model_meshes: dict, 
         pop, n_out, out_faces = populations[b], None, None
         if b == "tibia" and "fibula" in populations:  # the fibula shows in every image: carry it along
             pop, n_out, out_faces = coupled_population(populations["tibia"], populations["fibula"])
+        mesh = model_meshes[b]
+        n_bone = pop.n_vertices if n_out is None else n_out
+        if mesh.n_vertices != n_bone:
+            raise ValueError(f"{b}: the study's model has {mesh.n_vertices} vertices but the {b} shape model has "
+                             f"{n_bone}; reconstruct needs the model to be the SSM mesh (ssm:{b}) in its vertex order")
+        if method == "template":  # the population mean only (Karade's template), nothing trained
+            t = model_frame_transform(pop.mean_vertices[:n_bone], mesh.vertices)
+            models[b] = template_model(SurfaceMesh(apply_transform(t, pop.mean_vertices), pop.faces, name=b),
+                                       n_output=n_out, output_faces=out_faces)
+            info[b] = {"template": "population mean", "population_to_model": t.tolist()}
+            continue
         split = held_out_split(pop.n_subjects, exclude=pop.outlier_subjects)
         if exclude_subject is not None and int(exclude_subject) in split.train:
             s = int(exclude_subject)
             split = HeldOutSplit(split.n_subjects, tuple(i for i in split.train if i != s),
                                  tuple(sorted(split.test + (s,))), split.excluded, split.seed)
         ts = training_set(pop, split)
-        mesh = model_meshes[b]
-        n_bone = ts.n_vertices if n_out is None else n_out
-        if mesh.n_vertices != n_bone:
-            raise ValueError(f"{b}: the study's model has {mesh.n_vertices} vertices but the {b} shape model has "
-                             f"{n_bone}; reconstruct needs the model to be the SSM mesh (ssm:{b}) in its vertex order")
         k = int(components)
         kw = dict(name=b, n_output=n_out, output_faces=out_faces)
         if method == "kpca":
@@ -162,7 +172,9 @@ def _open_study(src: Path, staging: Path):
     from .store import DB_NAME, Study
 
     if (src / DB_NAME).is_file():
-        return Study.open(src, user=WHO), None, False
+        study = Study.open(src, user=WHO)
+        kept = study.folder / "evaluation" / "truth.json"  # a study imported from a synth folder keeps its truth
+        return study, (json.loads(kept.read_text()) if kept.is_file() else None), False
     if (src / "truth.json").is_file():
         study = create_study_from_folder(src, staging / "study", user=WHO, models="mean")
         return study, json.loads((src / "truth.json").read_text()), True
@@ -245,14 +257,14 @@ def _accepted(study, bones, frames_text, accept_all: bool) -> dict:
     return init
 
 
-def _field_of_view(models, views, init, bones) -> list:
+def _field_of_view(meshes, views, init, bones) -> list:
     """Frames where every bone is in view; a bone out of view in most frames is an error."""
     from recon.costs import BoneState, visible_fraction
 
     out_of_view = {b: [] for b in bones}
     for f, poses in init.items():
         for b in bones:
-            seen = max(visible_fraction(models[b].template, BoneState(poses[b]), ev.camera) for ev in views[f])
+            seen = max(visible_fraction(meshes[b], BoneState(poses[b]), ev.camera) for ev in views[f])
             if seen < 0.1:
                 out_of_view[b].append(f)
     for b, bad in out_of_view.items():
@@ -370,20 +382,29 @@ def run_reconstruct(study_path, out, *, bones=("femur", "tibia"), method: str = 
             populations = load_population(bones=tuple(bones) + (("fibula",) if "tibia" in bones else ()),
                                           side=study.side)
         subject = truth.get("subject") if truth else None
-        models, model_info = shape_models_for(
-            populations, bones, "pca" if method == "lsd" else method, model_meshes, components=components,
-            sigma_mm=sigma_mm, exclude_subject=subject if isinstance(subject, int) else None)
-        templates = {b: models[b].template for b in bones}  # with attached bones (the tibia's fibula)
+
+        def build(kind):
+            return shape_models_for(populations, bones, kind, model_meshes, components=components, sigma_mm=sigma_mm,
+                                    exclude_subject=subject if isinstance(subject, int) else None)
+
+        # cheap checks first: the vertex counts, then (session study) the accepted frames and the view
+        build("template")
         t_track = time.perf_counter()
         views = None
+        models = None
         if imported:
-            views = _seed_and_track(study, truth, bones, templates, progress, cancel)
+            models, model_info = build("template" if method == "lsd" else method)
+            views = _seed_and_track(study, truth, bones, {b: m.template for b, m in models.items()}, progress, cancel)
         t_track = time.perf_counter() - t_track
         init = _accepted(study, bones, frames, accept_all)
         if views is None:
             views = _evidence(study, sorted(init))
-        used = _field_of_view(models, views, init, bones)
+        used = _field_of_view(model_meshes, views, init, bones)
+        out_of_view = sorted(set(init) - set(used))
         init = {f: init[f] for f in used}
+        if models is None:
+            models, model_info = build("template" if method == "lsd" else method)
+        templates = {b: models[b].template for b in bones}  # with attached bones (the tibia's fibula)
         opts = options or ReconstructionOptions(strategy=strategy, shape_optimiser=shape_optimiser)
         left_out, history, timings = [], [], {}
         if method == "lsd":
@@ -400,7 +421,7 @@ def run_reconstruct(study_path, out, *, bones=("femur", "tibia"), method: str = 
 
         # -- outputs into the staging folder --------------------------------------------------
         report = {"study": str(src), "method": method, "bones": {}, "frames": sorted(poses),
-                  "frames_left_out": left_out, "views": len(study.camera_names()),
+                  "frames_left_out": left_out, "frames_out_of_view": out_of_view, "views": len(study.camera_names()),
                   "strategy": strategy if method != "lsd" else None,
                   "imported_synthetic": bool(imported), "history": history}
         for b in bones:
@@ -412,7 +433,7 @@ def run_reconstruct(study_path, out, *, bones=("femur", "tibia"), method: str = 
             if lsd_frames:
                 entry["lsd_frame"] = int(lsd_frames[b])
             if truth is not None:
-                tm = staging / "study" / "evaluation" / f"{b}_true.ply"
+                tm = study.folder / "evaluation" / f"{b}_true.ply"
                 if tm.is_file():
                     entry["evaluation"] = _evaluation(meshes[b].vertices, load_mesh(tm),
                                                       templates[b].vertices[: models[b].n_bone_vertices])
@@ -429,7 +450,7 @@ def run_reconstruct(study_path, out, *, bones=("femur", "tibia"), method: str = 
         write_tra(staging / "poses.tra", [[poses[f][b] if f in poses else None for b in bones] for f in range(n)])
         # -- the study keeps the meshes (a session study: only now that everything worked) ----
         for b in bones:
-            params = [] if b not in z else models[b].coefficients(z[b])
+            params = models[b].coefficients(z[b]) if b in z else []
             study.add_shape_result(b, method, params, mesh=meshes[b], frames=sorted(poses), who=WHO,
                                    settings={"strategy": strategy, "components": components,
                                              "sigma_mm": sigma_mm if method == "kpca" else None})
