@@ -249,7 +249,7 @@ def test_subject0_biplane_femoral_component(femur_runs):
 
 def test_subject0_biplane_femoral_component_sits_on_the_image_step(subject0, subject0_images, femur_runs):
     """Checked without the registration's edges (see ``_step_offsets``): every run's outline lies on
-    the image's intensity step in both views -- no shift beyond 0.6 px (measured <= 0.45 px), no
+    the image's intensity step in both views -- no shift beyond 0.6 px (measured <= 0.47 px), no
     larger spread than the reference's worst -- while the reference pose is off it by up to ~2 px
     (measured 1.1-2.1 px in camera 1 at k = 24, 72, 96, 120, 216 and 1.1-1.3 px in camera 2 at
     k = 24, 72, 144). Every run that misses the issue's 1 px from the reference in a view does so
@@ -297,7 +297,7 @@ def test_subject0_femoral_masks_are_the_reference_rendered(subject0, subject0_im
 
 @pytest.mark.xfail(reason="the issue's reference is off the images: an edge-free step fit puts the image 1.1-2.1 px "
                           "from the reference outline (camera 1, k = 24, 72, 96, 120, 216; camera 2 1.1-1.3 px at "
-                          "k = 24, 72, 144) and within 0.45 px of ours in both views; our poses are 1.1-2.4 px (origin) "
+                          "k = 24, 72, 144) and within 0.5 px of ours in both views; our poses are 1.1-2.4 px (origin) "
                           "/ up to 0.8 deg from the reference there (and at k = 168, 240 0.5-0.8 deg where the "
                           "reference's outline spreads more about the image step than ours); see the two tests above",
                    strict=False)
