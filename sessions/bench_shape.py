@@ -22,9 +22,14 @@ seed 4; outliers 89, 170, 271 excluded from both):
   over those and over the whole bone.
 * ``results``: timings (median / p90 / min ms) in the table every benchmark prints.
 
-What it does NOT do: the two-stage reconstruction from fluoroscopy (issue 4 item 3) and
-the paper's Table 1 over synthetic deep-knee-bend sequences need the registration
-engine; this module reports the 3-D parts only.
+* ``table1`` (:func:`table1`): the KPCA paper's Table 1 layout -- per held-out subject the
+  femur and tibia surface RMS (eq. 19 over corresponding vertices after rigid
+  superimposition, size kept) of ``fluorokin reconstruct`` (the user's path:
+  :func:`sessions.reconstruct_cmd.run_reconstruct` on a ``fluorokin synth`` folder: frame 0
+  seeded 2 mm / 2 deg off the truth, tracked with the mean shape, two-stage reconstruction
+  over every frame), mean +/- SD, for single-plane and biplane synthetic deep knee bends,
+  with the time of each run; and a 120-frame two-bone single-plane run timed against the
+  3-minute target (``reconstruct_120f_2bones`` in the timing table).
 
 Caveat: the population's subjects are 10-mode PCA reconstructions, so linear PCA with 10
 components rebuilds held-out subjects almost exactly (what remains is the rigid
@@ -61,6 +66,7 @@ from __future__ import annotations
 
 import os
 import platform
+import shutil
 import time
 from pathlib import Path
 
@@ -68,7 +74,13 @@ import numpy as np
 
 from .bench import _versions, results_table, time_ms, timing_stats
 
-__all__ = ["bench_shape_models", "shape_model_tables", "laplacian_table", "format_table", "place_bone"]
+__all__ = ["bench_shape_models", "shape_model_tables", "laplacian_table", "table1", "format_table", "place_bone",
+           "TABLE1_TARGETS_MM", "TIMING_TARGET_S"]
+
+#: Table 1 targets (mean RMS, mm) per number of views, both bones (issue 4 item 6).
+TABLE1_TARGETS_MM = {1: 1.0, 2: 0.8}
+#: A 120-frame two-bone sequence is reconstructed within this (s, 2 cores).
+TIMING_TARGET_S = 180.0
 
 
 def place_bone(vertices, frame, rotation, position_mm) -> np.ndarray:
@@ -281,14 +293,74 @@ def _timings(populations: dict, runs: int) -> dict:
     return results
 
 
+def _reconstruct_case(populations, workdir: Path, subject: int, frames: int, views: int, method: str,
+                      width: int, height: int) -> dict:
+    from .reconstruct_cmd import run_reconstruct
+    from .synth_study import write_synth_study
+
+    synth = write_synth_study(workdir / f"synth_s{subject}_v{views}_f{frames}", subject=subject, motion="dkb",
+                              frames=frames, views=views, seed=subject, width=width, height=height,
+                              populations=populations)
+    t = time.perf_counter()
+    rep = run_reconstruct(synth, workdir / f"out_s{subject}_v{views}_f{frames}", method=method,
+                          populations=populations)
+    seconds = time.perf_counter() - t
+    row = {"subject": int(subject), "views": int(views), "frames": int(frames), "seconds": seconds,
+           "timings_s": rep["timings_s"], "frames_used": len(rep["frames"]),
+           "frames_left_out": rep["frames_left_out"], "frames_out_of_view": rep.get("frames_out_of_view", [])}
+    for b, e in rep["bones"].items():
+        ev = e["evaluation"]
+        row[b] = {"rms_mm": ev["rms_mm"], "mean_shape_rms_mm": ev["mean_shape_rms_mm"],
+                  "p2s_mean_mm": ev["p2s_mm"]["mean"], "p2s_max_mm": ev["p2s_mm"]["max"]}
+    shutil.rmtree(synth, ignore_errors=True)  # derived from the population: never kept
+    shutil.rmtree(workdir / f"out_s{subject}_v{views}_f{frames}", ignore_errors=True)
+    return row
+
+
+def table1(populations: dict, subjects, *, frames: int = 60, views=(1, 2), method: str = "pca", width: int = 640,
+           height: int = 480, timing_frames: int = 120, echo=None) -> dict:
+    """The paper's Table 1 over synthetic deep knee bends of held-out subjects (see the module notes)."""
+    import tempfile
+
+    say = echo or (lambda text: None)
+    out = {"method": method, "frames": int(frames), "image_size": [int(width), int(height)],
+           "subjects": [int(s) for s in subjects], "views": {}, "targets_mm": TABLE1_TARGETS_MM,
+           "note": ("RMS = eq. 19 over corresponding vertices of the whole bone after rigid superimposition (size "
+                    "kept); seeds: frame 0 2 mm / 2 deg off the truth, then tracking with the mean shape")}
+    with tempfile.TemporaryDirectory(prefix="fluorokin-table1-") as tmp:
+        work = Path(tmp)
+        for v in views:
+            rows = []
+            for s in subjects:
+                row = _reconstruct_case(populations, work, int(s), int(frames), int(v), method, width, height)
+                say(f"table 1: {v} view(s) subject {s}: femur {row['femur']['rms_mm']:.2f} mm, tibia "
+                    f"{row['tibia']['rms_mm']:.2f} mm, {row['seconds']:.0f} s")
+                rows.append(row)
+            summary = {}
+            for b in ("femur", "tibia"):
+                r = np.array([row[b]["rms_mm"] for row in rows])
+                summary[b] = {"mean_mm": float(r.mean()), "sd_mm": float(r.std(ddof=1)) if len(r) > 1 else 0.0,
+                              "meets_target": bool(r.mean() <= TABLE1_TARGETS_MM.get(int(v), 1.0))}
+            summary["seconds_mean"] = float(np.mean([row["seconds"] for row in rows]))
+            out["views"][str(v)] = {"rows": rows, "summary": summary}
+        if timing_frames:
+            row = _reconstruct_case(populations, work, int(subjects[0]), int(timing_frames), 1, method, width, height)
+            say(f"table 1: {timing_frames}-frame two-bone single-plane run: {row['seconds']:.0f} s")
+            out["timing_run"] = row
+    return out
+
+
 def bench_shape_models(runs: int = 5, loo_every: int = 10, bones=("femur", "tibia"), sigmas_mm=None,
                        laplacian_subjects: int = 10, fit_subjects: int | None = None, maps_dir=None,
-                       timings: bool = True) -> dict:
+                       timings: bool = True, table1_subjects: int = 5, table1_frames: int = 60,
+                       table1_views=(1, 2), timing_frames: int = 120, parts=("3d", "table1"), echo=None) -> dict:
     """The shape benchmark report (JSON-ready). Needs the bone population (downloads it once).
 
-    The defaults are the full benchmark (about 8 min on 2 busy cores); ``loo_every``,
-    ``laplacian_subjects``, ``fit_subjects`` (held-out subjects for the best fits, default all
-    10) and ``timings`` shrink it. ``maps_dir``: write signed-distance maps (PLY + VTK) of the
+    The defaults are the full benchmark (3-D parts about 8 min on 2 busy cores, Table 1 about
+    an hour); ``loo_every``, ``laplacian_subjects``, ``fit_subjects`` (held-out subjects for the
+    best fits, default all 10) and ``timings`` shrink the 3-D parts; ``table1_subjects``,
+    ``table1_frames``, ``table1_views`` and ``timing_frames`` (0: no 120-frame run) Table 1;
+    ``parts`` picks "3d" and/or "table1". ``maps_dir``: write signed-distance maps (PLY + VTK) of the
     first subject's Laplacian reconstructions there.
     """
     from recon import kpca as kp
@@ -301,13 +373,34 @@ def bench_shape_models(runs: int = 5, loo_every: int = 10, bones=("femur", "tibi
         raise ValueError(f"runs must be at least 1, got {runs}")
     t0 = time.perf_counter()
     populations = load_population()
+    parts = tuple(parts)
+    unknown = set(parts) - {"3d", "table1"}
+    if unknown or not parts:
+        raise ValueError(f"parts must be 3d and/or table1, got {','.join(parts) or 'none'}")
     sigmas = tuple(kp.PAPER_SIGMAS_MM if sigmas_mm is None else sigmas_mm)
-    tables = {bone: shape_model_tables(populations[bone], sigmas, loo_every=loo_every, fit_subjects=fit_subjects)
-              for bone in bones}
     split = held_out_split(populations["femur"].n_subjects, exclude=populations["femur"].outlier_subjects)
-    subjects = list(split.test[: int(laplacian_subjects)])
-    lsd = laplacian_table(populations, subjects, "femur", maps_dir=maps_dir) if laplacian_subjects else None
-    results = _timings(populations, runs) if timings else {}
+    tables, lsd, results = {}, None, {}
+    if "3d" in parts:
+        tables = {bone: shape_model_tables(populations[bone], sigmas, loo_every=loo_every, fit_subjects=fit_subjects)
+                  for bone in bones}
+        subjects = list(split.test[: int(laplacian_subjects)])
+        lsd = laplacian_table(populations, subjects, "femur", maps_dir=maps_dir) if laplacian_subjects else None
+        results = _timings(populations, runs) if timings else {}
+    t1 = None
+    if "table1" in parts:
+        n = int(table1_subjects)
+        if not 1 <= n <= len(split.test):
+            raise ValueError(f"--subjects must be in 1..{len(split.test)} (the held-out subjects), got {n}")
+        if int(table1_frames) < 2:
+            raise ValueError(f"--frames must be at least 2, got {table1_frames}")
+        t1 = table1(populations, split.test[:n], frames=int(table1_frames), views=tuple(table1_views),
+                    timing_frames=int(timing_frames), echo=echo)
+        for v, block in t1["views"].items():
+            results[f"reconstruct_{t1['frames']}f_{v}v"] = timing_stats(
+                np.array([r["seconds"] * 1000.0 for r in block["rows"]]), None)
+        if "timing_run" in t1:
+            results[f"reconstruct_{timing_frames}f_2bones"] = timing_stats(
+                np.array([t1["timing_run"]["seconds"] * 1000.0]), TIMING_TARGET_S * 1000.0)
     return {
         "benchmark": "shape",
         "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(),
@@ -318,8 +411,9 @@ def bench_shape_models(runs: int = 5, loo_every: int = 10, bones=("femur", "tibi
         "shape_models": tables,
         "laplacian": lsd,
         "results": results,
+        "table1": t1,
+        "parts": list(parts),
         "seconds": time.perf_counter() - t0,
-        "not_covered": "two-stage reconstruction from fluoroscopy (Table 1 layout) needs the registration engine",
     }
 
 
@@ -370,6 +464,37 @@ def format_table(report: dict) -> str:
                     st = m[stage]
                     lines.append(f"    {stage:<8}{st['p2s_mean']:7.3f}{st['p2s_rms']:7.3f}{st['p2s_max']:7.3f}"
                                  f"{st['rms_eq19_fov']:8.3f}{st['rms_eq19_all']:8.3f}")
+    t1 = report.get("table1")
+    if t1:
+        lines += ["", f"== Table 1: {t1['method']} reconstruction of held-out subjects, {t1['frames']}-frame deep "
+                      f"knee bends, {t1['image_size'][0]}x{t1['image_size'][1]}",
+                  f"   {t1['note']}", ""]
+        views = sorted(t1["views"])
+        head = "| subject |" + "".join(f" femur {v}-plane mm | tibia {v}-plane mm | s |" for v in
+                                       [("single" if v == "1" else "bi") for v in views])
+        lines += [head, "|---|" + "---|---|---|" * len(views)]
+        for i, s in enumerate(t1["subjects"]):
+            cells = []
+            for v in views:
+                r = t1["views"][v]["rows"][i]
+                cells.append(f" {r['femur']['rms_mm']:.2f} | {r['tibia']['rms_mm']:.2f} | {r['seconds']:.0f} |")
+            lines.append(f"| {s} |" + "".join(cells))
+        cells = []
+        for v in views:
+            sm = t1["views"][v]["summary"]
+            cells.append(f" {sm['femur']['mean_mm']:.2f} ± {sm['femur']['sd_mm']:.2f} | "
+                         f"{sm['tibia']['mean_mm']:.2f} ± {sm['tibia']['sd_mm']:.2f} | {sm['seconds_mean']:.0f} |")
+        lines.append("| mean ± SD |" + "".join(cells))
+        for v in views:
+            sm = t1["views"][v]["summary"]
+            target = t1["targets_mm"].get(int(v), t1["targets_mm"].get(str(v)))
+            ok = "met" if sm["femur"]["meets_target"] and sm["tibia"]["meets_target"] else "MISSED"
+            lines.append(f"target {v} view(s): mean <= {target} mm per bone: {ok}")
+        if t1.get("timing_run"):
+            tr = t1["timing_run"]
+            lines.append(f"{tr['frames']}-frame two-bone single-plane run (subject {tr['subject']}): {tr['seconds']:.0f} s "
+                         f"(target {TIMING_TARGET_S:.0f} s; femur {tr['femur']['rms_mm']:.2f} mm, tibia "
+                         f"{tr['tibia']['rms_mm']:.2f} mm)")
     machine = report["machine"]
     header = [f"shape benchmark: {machine['cpu_count']} CPUs, {machine['platform']}, {report['runs']} runs, "
               f"{report.get('seconds', 0):.0f} s in all"]

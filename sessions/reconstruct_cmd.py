@@ -104,7 +104,7 @@ def cmd_reconstruct(args) -> int:
 
 
 def _stderr_progress(p) -> None:
-    if not p.stage.startswith("stage 1 frame") or p.iteration % 20 == 0:
+    if not ("frame" in p.stage and "joint" not in p.stage) or p.iteration % 50 == 0:
         print(f"  {p.iteration:5d}  {p.stage[:60]:60s}  cost {p.cost:.5g}", file=sys.stderr)
 
 

@@ -147,7 +147,12 @@ def cmd_bench(args) -> int:
     elif args.what == "shape":  # the 3-D parts: shape models and template deformation
         from sessions import bench_shape
 
-        report, table = bench_shape.bench_shape_models(runs=args.runs), bench_shape.format_table
+        parts = tuple(p.strip() for p in (args.parts or "3d,table1").split(",") if p.strip())
+        report = bench_shape.bench_shape_models(runs=args.runs, parts=parts, table1_subjects=args.subjects,
+                                                table1_frames=args.frames, timing_frames=args.track_frames,
+                                                table1_views=tuple(int(v) for v in (args.views or "1,2").split(",")),
+                                                echo=lambda text: print(text, file=sys.stderr, flush=True))
+        table = bench_shape.format_table
     elif args.what == "viewer":  # gizmo -> overlay latency, streaming rate, cancel latency (issue 6)
         from viewer import bench_viewer
 
@@ -271,12 +276,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--images", type=int, default=30, help="pose: images per set (default 30)")
     p.add_argument("--sets", help="pose: image sets, e.g. 1,2,3 (default all)")
     p.add_argument("--methods", help="pose: optimisers, e.g. lm,pattern (default all)")
-    p.add_argument("--views", help="pose: 1, 2 or 1,2 (default 1,2)")
-    p.add_argument("--track-frames", type=int, default=120, help="pose: frames of the tracked deep knee bend (0: skip)")
+    p.add_argument("--views", help="pose, shape: 1, 2 or 1,2 (default 1,2)")
+    p.add_argument("--track-frames", type=int, default=120,
+                   help="pose, shape: frames of the tracked (pose) / reconstructed (shape) deep knee bend timed (0: skip)")
     p.add_argument("--slow-images", type=int, default=3,
                    help="pose: images per set for optimisers other than lm/auto (default 3)")
     p.add_argument("--calibration-images", type=int, default=10,
                    help="pose: images per modality for the edge-offset calibration (default 10)")
+    p.add_argument("--subjects", type=int, default=5, help="shape: held-out subjects in Table 1 (default 5)")
+    p.add_argument("--frames", type=int, default=60, help="shape: frames per Table 1 sequence (default 60)")
+    p.add_argument("--parts", help="shape: 3d and/or table1 (default both)")
     p.add_argument("--out", help="JSON report path (default: bench-WHAT.json)")
     p.set_defaults(func=cmd_bench)
     from sessions.session_cli import add_session_parser
