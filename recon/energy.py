@@ -32,7 +32,8 @@ from .costs import BoneState, FrameCost, model_centre
 from .mesh import SurfaceMesh
 
 __all__ = ["EnergyValue", "EnergySum", "FrameCostEnergy", "projection_roi", "crop_camera", "render_in_roi", "Roi",
-           "EnergyResult", "register_energy", "ENERGY_DOFS", "ENERGY_METHODS"]
+           "EnergyResult", "register_energy", "ENERGY_DOFS", "ENERGY_METHODS", "hessian_directions", "energy_cameras",
+           "visible_centre"]
 
 
 @dataclass(frozen=True)
@@ -181,7 +182,7 @@ def render_in_roi(render, mesh: SurfaceMesh, pose, camera: Camera, roi: Roi) -> 
 # Registration with a scalar energy
 # ---------------------------------------------------------------------------------------------
 #: Local parameters of one bone in :func:`register_energy`: rotations (deg) about the camera-1
-#: axes through the bone's centroid, then the centroid's translation (mm) along them.
+#: axes through the bone's rotation centre, then that centre's translation (mm) along them.
 ENERGY_DOFS = ("rx_deg", "ry_deg", "rz_deg", "x_mm", "y_mm", "z_mm")
 #: Fregly's order: in-plane DOFs of camera 1 first (x, y, rotation about the line of sight).
 INPLANE_FIRST = (3, 4, 2, 0, 1, 5)
@@ -290,9 +291,41 @@ def hessian_directions(f, x0, h, blocks) -> tuple[np.ndarray, np.ndarray]:
     return np.array(dirs), np.array(steps)
 
 
+def energy_cameras(energy) -> list:
+    """The cameras an energy looks through (``cameras`` or its views' cameras; of an
+    :class:`EnergySum`, every part's), or ``[]``."""
+    if isinstance(energy, EnergySum):
+        out = []
+        for _, _, e in energy.parts:
+            out += [c for c in energy_cameras(e) if all(c is not d for d in out)]
+        return out
+    cams = getattr(energy, "cameras", None)
+    if cams is not None:
+        return list(cams)
+    views = getattr(energy, "views", None) or []
+    return [v.camera for v in views if hasattr(v, "camera")]
+
+
+def visible_centre(mesh: SurfaceMesh, state: BoneState, cameras) -> np.ndarray:
+    """The centroid (model frame, mm) of the vertices that project inside at least one camera's
+    image at ``state``; the vertex centroid when none does or no camera is given."""
+    if not cameras:
+        return np.asarray(model_centre(mesh), float)
+    world = state.world_points(mesh.vertices, model_centre(mesh))
+    seen = np.zeros(mesh.n_vertices, bool)
+    for cam in cameras:
+        uv = cam.project(world)
+        seen |= np.all(np.isfinite(uv), axis=1) & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & \
+            (uv[:, 0] <= cam.width - 1) & (uv[:, 1] <= cam.height - 1)
+    if seen.sum() < 3:
+        return np.asarray(model_centre(mesh), float)
+    return mesh.vertices[seen].mean(axis=0)
+
+
 def register_energy(energy, init, *, method: str = "pattern", names=None, steps=(2.0, 2.0, 2.0, 1.0, 1.0, 2.0),
                     tolerances=(0.05, 0.05, 0.05, 0.05, 0.05, 0.1), max_steps=(6.0, 6.0, 6.0, 4.0, 4.0, 10.0),
-                    inplane_first: bool = True, directions: str = "axes", max_evaluations: int | None = 4000,
+                    inplane_first: bool = True, directions: str = "axes", rotation_centre: str = "visible",
+                    max_evaluations: int | None = 4000,
                     search_options: dict | None = None, callback=None, cancel=None) -> EnergyResult:
     """Minimise a scalar ``energy`` (see the module notes) over the poses of its bones.
 
@@ -313,7 +346,7 @@ def register_energy(energy, init, *, method: str = "pattern", names=None, steps=
         rasterised), ending 1-2 mm / 1-3 deg off in half of the starts.
     names : bone names (default the meshes' names).
     steps, tolerances, max_steps : per local parameter (:data:`ENERGY_DOFS`: deg about the
-        camera-1 axes through the centroid, mm along them; one number, 6 (every bone) or 6 per
+        camera-1 axes through the rotation centre, mm along them; one number, 6 (every bone) or 6 per
         bone): the initial step / sample spacing, the stopping size and the largest step.
         The depth (``z_mm``) is nearly flat in a single view: its largest step is kept small so
         that the search does not run along it.
@@ -323,6 +356,13 @@ def register_energy(energy, init, *, method: str = "pattern", names=None, steps=
         evaluations per bone and stage), meant for DOFs that are coupled in one view (depth
         with out-of-plane rotation). Measured on the synthetic knee frames it ended no better
         than "axes" for the hybrid energy and the DRR.
+    rotation_centre : "visible" (default): the rotations turn about the centroid of the part of
+        each bone that projects into the images at its initial pose (:func:`visible_centre`);
+        "centroid": about the vertex centroid (:func:`recon.costs.model_centre`). A long bone's
+        centroid lies far up its shaft, outside the field of view: rotating about it moves the
+        visible part sideways, so every rotation has to be undone by a translation, a coupling
+        that coordinate polls follow badly (measured: biplane femur rotations 1-2.5 deg off about
+        the centroid, below 0.5 deg about the visible part).
     inplane_first : begin with a search of the first energy over camera 1's in-plane DOFs only
         (x, y and the rotation about the line of sight of every bone; Fregly orders his search
         the same way), so that an in-plane offset is not absorbed by out-of-plane rotation.
@@ -364,7 +404,10 @@ def register_energy(energy, init, *, method: str = "pattern", names=None, steps=
         raise ValueError(f"expected {len(meshes)} initial poses, got {len(init)}")
     states0 = [s if isinstance(s, BoneState) else BoneState(s if isinstance(s, Pose) else Pose(np.asarray(s, float)))
                for s in init]
-    centres = [model_centre(m) for m in meshes]
+    if rotation_centre not in ("visible", "centroid"):
+        raise ValueError(f"rotation_centre must be 'visible' or 'centroid', got {rotation_centre!r}")
+    cams = energy_cameras(schedule[0]) if rotation_centre == "visible" else []
+    centres = [visible_centre(m, s, cams) for m, s in zip(meshes, states0)]
     nb = len(meshes)
     h = _per_bone(steps, nb, "steps")
     tol = _per_bone(tolerances, nb, "tolerances")

@@ -8,7 +8,8 @@ cost without the Jacobian, as a derivative-free search sees it):
 
 * time per evaluation (median, p90, min over ``runs`` calls, after a warm-up): femur alone, and
   femur + tibia (hybrid with the collision score of Algorithm 2);
-* accuracy: ``starts`` starts perturbed by up to +/-2 mm and +/-3 deg from the truth, each
+* accuracy: ``starts`` starts perturbed by up to +/-2 mm and +/-3 deg from the truth in each
+  JointTrack parameter (rotations about the model origin, at the knee), each
   registered by :func:`recon.energy.register_energy` (pattern search); errors at the femur's
   articular centroid (x, y in-plane, z depth, mm) and of the rotation about the line of sight
   (deg): median and maximum of the absolute values, evaluations and seconds per registration.
@@ -58,7 +59,8 @@ def bench_energy(runs: int = 20, starts: int = 5, width: int = 640, height: int 
     """The JSON-ready report (see the module notes)."""
     from scipy.spatial.transform import Rotation
 
-    from recon.costs import CostWeights, FrameCost, apply_step, frame_evidence, model_centre
+    from recon.costs import BoneState, CostWeights, FrameCost, frame_evidence
+    from recon.pose import Pose
     from recon.drr import DrrNccCost
     from recon.energy import FrameCostEnergy, register_energy
     from recon.hybrid import CondyleCollision, HybridEnergy, hybrid_view
@@ -91,9 +93,9 @@ def bench_energy(runs: int = 20, starts: int = 5, width: int = 640, height: int 
                for name, (e, s) in tasks.items()}
 
     rng = np.random.default_rng(seed)
-    centre = model_centre(femur)
     art = femur.vertices[knee.femur_articular].mean(axis=0)
-    start_states = [apply_step(truth[0], np.r_[np.radians(rng.uniform(-3, 3, 3)), rng.uniform(-2, 2, 3)], centre)
+    jt = truth[0].pose.as_jt_euler312()
+    start_states = [BoneState(Pose.from_jt_euler312(*(jt + np.r_[rng.uniform(-2, 2, 3), rng.uniform(-3, 3, 3)])))
                     for _ in range(starts)]
     schedules = {
         "hybrid": [hybrid1.with_scale(2.0), hybrid1],

@@ -56,8 +56,11 @@ def moved(state: BoneState, mesh: SurfaceMesh, dof: int, amount: float) -> BoneS
 
 
 def perturbed(state: BoneState, mesh: SurfaceMesh, rng, mm: float = 2.0, deg: float = 3.0) -> BoneState:
-    d = np.r_[np.radians(rng.uniform(-deg, deg, 3)), rng.uniform(-mm, mm, 3)]
-    return apply_step(state, d, model_centre(mesh))
+    """``state`` with its JointTrack parameters (x, y, z mm; z_rot, x_rot, y_rot deg: rotations about
+    the model origin, which for the knee models is at the knee) each moved by up to +/- ``mm`` /
+    ``deg``. (``mesh`` is accepted for symmetry with :func:`moved`.)"""
+    v = state.pose.as_jt_euler312() + np.r_[rng.uniform(-mm, mm, 3), rng.uniform(-deg, deg, 3)]
+    return BoneState(Pose.from_jt_euler312(*v), state.scale)
 
 
 def inplane_errors(pose: Pose, truth: Pose, point_model) -> tuple[float, float, float, float]:

@@ -246,8 +246,8 @@ def test_edge_cost_plus_collision_score_registers_two_bones_without_collision(at
     fem, tib = scene.truth
     names = ["femur", "tibia"]
     # from a perturbed, collision-free start: both bones in place, still collision-free
-    start = [_along_tibia(scene, moved(moved(fem, scene.femur, 3, 1.0), scene.femur, 2, 1.5), 1.0),
-             moved(tib, scene.shank, 4, -1.0)]
+    jt = fem.pose.as_jt_euler312() + [1.0, 0.0, 0.0, 1.5, 0.0, 0.0]  # +1 mm x, +1.5 deg about the line of sight
+    start = [_along_tibia(scene, BoneState(Pose.from_jt_euler312(*jt)), 1.0), moved(tib, scene.shank, 4, -1.0)]
     res = register_energy(energy, start, method="pattern", names=names)
     assert not col.test(*res.states).collided and res.terms["collision.collision"] == 0.0
     assert set(res.terms) == {"edge.edge", "collision.collision"} and set(res.poses) == set(names)
