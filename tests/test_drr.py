@@ -15,6 +15,7 @@ from _energy_helpers import inplane_errors, knee_scene, moved, perturbed
 from recon.drr import DrrNccCost, drr_image, ncc
 from recon.energy import EnergySum, Roi, register_energy
 from recon.mesh import SurfaceMesh
+from recon.pose import pose_distance
 
 
 # -- NCC ---------------------------------------------------------------------------------------
@@ -94,6 +95,18 @@ def test_pattern_search_with_the_drr_cost_recovers_a_perturbed_pose(scene):
         assert abs(dx) < 1.0 and abs(dy) < 1.0 and abs(drz) < 1.0
         assert abs(dz) < 5.0  # the DRR models the attenuation profile: depth, too, is found roughly
         assert res.scores["NCC"] > cost.evaluate([start]).scores["NCC"]
+
+
+@pytest.mark.network
+def test_biplane_registration_with_the_drr_cost_finds_all_six_dofs(scene):
+    cost = DrrNccCost([scene.femur], scene.cameras, scene.images)
+    start = perturbed(scene.truth[0], scene.femur, np.random.default_rng(5), mm=2.0, deg=3.0)
+    res = register_energy(cost, [start], method="pattern")
+    c = _articular_centre(scene)[None]
+    d = res.pose.apply(c)[0] - scene.truth[0].pose.apply(c)[0]
+    _, rot_deg = pose_distance(res.pose, scene.truth[0].pose)
+    print(f"drr biplane: {np.round(d, 2)} mm, {rot_deg:.2f} deg, {res.evaluations} evaluations, {res.seconds:.1f} s")
+    assert np.all(np.abs(d) < 0.5) and rot_deg < 0.5
 
 
 @pytest.mark.network

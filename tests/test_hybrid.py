@@ -19,7 +19,7 @@ from recon.costs import BoneState, CostWeights, FrameCost, frame_evidence
 from recon.energy import EnergySum, EnergyValue, FrameCostEnergy, projection_roi, register_energy
 from recon.hybrid import CondyleCollision, HybridEnergy, HybridWeights, hybrid_view
 from recon.mesh import SurfaceMesh
-from recon.pose import Pose
+from recon.pose import Pose, pose_distance
 from recon.progress import Cancelled, CancelToken, ProgressLog
 from recon.render import silhouette_mask
 
@@ -213,6 +213,18 @@ def test_pattern_search_with_the_hybrid_energy_recovers_a_perturbed_pose(attenua
         assert [p.iteration for p in log.reports] == list(range(1, len(log) + 1))
         assert set(log.reports[-1].terms) == {"edge", "region", "homogeneity"}
         assert log.reports[-1].cost == pytest.approx(res.cost)
+
+
+def test_biplane_registration_with_the_hybrid_energy_finds_all_six_dofs(population):
+    scene = knee_scene(population, views=2)  # attenuated, two views 75 deg apart
+    views = [hybrid_view(im, c) for im, c in zip(scene.images, scene.cameras)]
+    energy = HybridEnergy([scene.femur], views)
+    start = perturbed(scene.truth[0], scene.femur, np.random.default_rng(5), mm=2.0, deg=3.0)
+    res = register_energy([energy.with_scale(2.0), energy], [start], method="pattern")
+    d = res.pose.apply(_articular_centre(scene)[None])[0] - scene.truth[0].pose.apply(_articular_centre(scene)[None])[0]
+    _, rot_deg = pose_distance(res.pose, scene.truth[0].pose)
+    print(f"hybrid biplane: {np.round(d, 2)} mm, {rot_deg:.2f} deg, {res.evaluations} evaluations, {res.seconds:.1f} s")
+    assert np.all(np.abs(d) < 0.5) and rot_deg < 1.0
 
 
 def test_cancel_stops_within_one_iteration_with_the_best_pose_so_far(attenuated):
