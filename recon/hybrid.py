@@ -72,9 +72,11 @@ with ``C = 1`` (a collision outweighs every image term together). On the synthet
 ``E_e`` runs from ~0.7 at the true pose to ~0.1 a few pixels off, ``E_r`` from ~0.4 to ~0.1 and
 ``E_h`` (ratio form) from ~0.45 to ~0.9.
 
-Speed: one evaluation with the population femur and tibia in a 640x480 frame costs a few ms
-(2 cores; ``fluorokin bench``-style figures are in the module tests' report). Only the box
-covered by the projections is rendered and filtered.
+Speed: only the box covered by the projections is rendered and filtered. ``python -m
+sessions.bench_energy`` measures ms per evaluation and accuracy against the DRR and edge costs;
+on this (shared, loaded) 2-core machine one evaluation with the population femur in a 640x480
+frame took 3.3 ms at best (median ~8-16 ms under a load average of 7-11), femur and tibia
+together about twice that.
 
 Poses are :class:`recon.costs.BoneState` (rigid; ``scale`` 1). Lengths mm, image positions px.
 """
@@ -536,14 +538,16 @@ class HybridEnergy:
                             homogeneity=self.homogeneity, edge_offset_px=self.edge_offset_px)
 
     # -- pieces -------------------------------------------------------------------------------
-    def masks(self, states: Sequence[BoneState], v: int) -> tuple[Roi, list[np.ndarray]]:
-        """The ROI of view ``v`` (all bones' projections plus a margin) and each bone's silhouette in it."""
+    def masks(self, states: Sequence[BoneState], v: int) -> tuple[Roi, list[np.ndarray], list[Roi]]:
+        """The ROI of view ``v`` (all bones' projections plus a margin), each bone's silhouette in it,
+        and each bone's own ROI (its projection plus the margin)."""
         cam = self.views[v].camera
+        rois = [projection_roi(mesh, s, cam, self.margin_px) for mesh, s in zip(self.meshes, states)]
         roi = Roi(0, 0, 0, 0)
-        for mesh, s in zip(self.meshes, states):
-            roi = roi.union(projection_roi(mesh, s, cam, self.margin_px))
+        for r in rois:
+            roi = roi.union(r)
         masks = [render_in_roi(silhouette_mask, mesh, s.pose, cam, roi) for mesh, s in zip(self.meshes, states)]
-        return roi, masks
+        return roi, masks, rois
 
     def outline_px(self, b: int, state: BoneState, v: int, contour: str = "outer", *, mask=None,
                    roi: Roi | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -571,7 +575,7 @@ class HybridEnergy:
         ee, er, eh = [], [], []
         per = {}
         for v, view in enumerate(self.views):
-            roi, masks = self.masks(states, v)
+            roi, masks, rois = self.masks(states, v)
             img = np.ascontiguousarray(view.image[roi.slices]) if not roi.empty else np.zeros((0, 0), np.float32)
             for b, state in enumerate(states):
                 other = None
@@ -588,8 +592,12 @@ class HybridEnergy:
                 if w.edge > 0:
                     ee.append(self._edge_score(edges, view, roi, other))
                     per[f"E_e/{key}"] = ee[-1]
-                if w.region > 0:
-                    er.append(self._region_score(view, img, masks[b], other, roi))
+                if w.region > 0:  # over the bone's own box: the model image is constant elsewhere
+                    sub = rois[b]
+                    ls = (slice(sub.y0 - roi.y0, sub.y0 - roi.y0 + sub.height),
+                          slice(sub.x0 - roi.x0, sub.x0 - roi.x0 + sub.width))
+                    er.append(self._region_score(view, img[ls], masks[b][ls], None if other is None else other[ls],
+                                                 sub))
                     per[f"E_r/{key}"] = er[-1]
                 if w.homogeneity > 0:
                     eh.append(self._homogeneity_score(img, masks[b], outline, roi))
