@@ -2,11 +2,12 @@
 
 The intensity-based approach of Autoscoper (Brown University's XROMM tracker) renders a
 digitally reconstructed radiograph (DRR) of the bone at the candidate pose and scores its
-normalised cross-correlation (NCC) with the radiograph; the optimiser minimises ``1 - NCC``.
-Autoscoper ray-casts a CT volume; here the bone is a closed surface mesh of uniform density,
-so the DRR is built from the path length of each pixel's ray through the mesh
-(:func:`recon.render.thickness_image`), i.e. a homogeneous-bone DRR. It is for comparison with
-the feature-based costs (issue 3 item 1(d)).
+normalised cross-correlation (NCC) with the radiograph; here the cost to minimise is
+``1 - NCC`` (issue 3 item 1(d)). This is modelled on that approach, not a port of Autoscoper's
+code. Autoscoper ray-casts a CT volume; here the bone is a closed surface mesh of uniform
+density, so the DRR is built from the path length of each pixel's ray through the mesh
+(:func:`recon.render.thickness_image`), i.e. a homogeneous-bone DRR. It is for comparison
+with the feature-based costs. Register with it through :func:`recon.energy.register_energy`.
 
 :class:`DrrNccCost` per view:
 
@@ -19,8 +20,8 @@ the feature-based costs (issue 3 item 1(d)).
    either image's intensity, so only ``mu``'s shape of ``exp`` matters, not the display
    mapping's offset and gain.
 3. Both images are high-pass filtered, ``X - G * X`` with a Gaussian ``G`` of
-   ``highpass_sigma_px`` (default 4 px; 0 turns it off). Autoscoper, too, filters both images
-   before correlating them (its per-view filter chain); here the filter removes what a
+   ``highpass_sigma_px`` (default 4 px; 0 turns it off). Autoscoper, too, offers filters on both
+   images before the correlation (Sobel, contrast, ...); here the filter removes what a
    bone-only DRR cannot explain -- the soft tissue's slow shading, the display curve's offset
    -- which otherwise biases the optimum by ~1 mm and ~1 deg on the synthetic frames. The frame
    is filtered once; the DRR over the ROI (whose margin is at least ``3 sigma + 2`` px).

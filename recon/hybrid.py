@@ -78,6 +78,15 @@ on this (shared, loaded) 2-core machine one evaluation with the population femur
 frame took 3.3 ms at best (median ~8-16 ms under a load average of 7-11), femur and tibia
 together about twice that.
 
+Registration: :func:`recon.energy.register_energy` (pattern search, as in the paper), e.g. with
+``[energy.with_scale(2.0), energy]`` coarse to fine. Measured on attenuated synthetic frames of
+the mean knee (``tests/test_hybrid.py``, ``sessions.bench_energy``): from starts +/-2 mm and
++/-3 deg off, single plane, the femur ends within ~0.4 mm in-plane and ~0.5 deg about the line of
+sight, but 15-20 mm too far from the source: blurred, attenuated edges lie inside the true
+outline and every term of the energy prefers a smaller projection (Fregly's edge bias, issue 3
+item 6; ``edge_offset_px`` corrects ``E_e`` only). Biplane: all six DOFs within ~0.2 mm and
+~0.6 deg.
+
 Poses are :class:`recon.costs.BoneState` (rigid; ``scale`` 1). Lengths mm, image positions px.
 """
 
