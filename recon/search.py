@@ -57,7 +57,11 @@ constant)
   median error against 0.09 px / 0.16 deg when moving to the cubic's minimum whenever it
   lies within the fit's ``s``.
 * The paper's sequence order came from a sensitivity analysis; here it is ``dof_order``
-  (default: the parameter order).
+  (default: the parameter order). The 1-D searches run along the coordinate axes of ``x``
+  (the paper's pose parameters) unless ``directions`` are given: registration
+  (:mod:`recon.register`, method "cubic") passes the eigenvectors of the local Gauss-Newton
+  Hessian, because one-parameter-at-a-time searches zig-zag in the coupled out-of-plane
+  valley of single-plane registration.
 * The whole sequence stops when a sweep lowers the objective by less than ``ftol_abs`` or
   ``ftol_rel * |f|``, or when no parameter moved by more than its tolerance.
 * The spacing found for a parameter is carried into its next 1-D search (as a starting
