@@ -341,9 +341,9 @@ def register_energy(energy, init, *, method: str = "pattern", names=None, steps=
     method : "pattern" (:func:`recon.search.pattern_search`, the KPCA paper's optimiser) or
         "cubic" (:func:`recon.search.cubic_fit_search`, Fregly's, in-plane DOFs first; its noise
         threshold ``s_max`` defaults to 0.01 here, in the energies' dimensionless units). On the
-        synthetic knee frames the cubic fit did worse than the pattern search with the hybrid
-        energy and the DRR (these energies are rough at sub-pixel scale: the masks are
-        rasterised), ending 1-2 mm / 1-3 deg off in half of the starts.
+        synthetic knee frames it ends where the pattern search does, at 1-3x its evaluations
+        (the hybrid energy is rough at sub-pixel scale -- its masks are rasterised -- which
+        sends the cubic fits to region 4 often).
     names : bone names (default the meshes' names).
     steps, tolerances, max_steps : per local parameter (:data:`ENERGY_DOFS`: deg about the
         camera-1 axes through the rotation centre, mm along them; one number, 6 (every bone) or 6 per

@@ -98,6 +98,16 @@ def test_pattern_search_with_the_drr_cost_recovers_a_perturbed_pose(scene):
 
 
 @pytest.mark.network
+def test_freglys_cubic_fit_search_with_the_drr_cost(scene):
+    cost = DrrNccCost([scene.femur], scene.cameras[:1], scene.images[:1])
+    start = perturbed(scene.truth[0], scene.femur, np.random.default_rng(1), mm=2.0, deg=3.0)
+    res = register_energy(cost, [start], method="cubic")
+    dx, dy, dz, drz = inplane_errors(res.pose, scene.truth[0].pose, _articular_centre(scene))
+    print(f"drr cubic: {dx:+.2f} {dy:+.2f} mm {drz:+.2f} deg (depth {dz:+.1f} mm), {res.evaluations} evaluations")
+    assert abs(dx) < 1.0 and abs(dy) < 1.0 and abs(drz) < 1.0 and res.method == "cubic"
+
+
+@pytest.mark.network
 def test_biplane_registration_with_the_drr_cost_finds_all_six_dofs(scene):
     cost = DrrNccCost([scene.femur], scene.cameras, scene.images)
     start = perturbed(scene.truth[0], scene.femur, np.random.default_rng(5), mm=2.0, deg=3.0)
