@@ -80,7 +80,7 @@ from .progress import Cancelled, CancelToken, Progress, ProgressCallback
 from .shape_data import apply_transform, similarity_transform
 
 __all__ = [
-    "ShapeModel", "template_model", "coupled_population", "pca_shape_model", "kpca_shape_model", "model_frame_transform", "ReconstructionOptions",
+    "ShapeModel", "template_model", "shape_from_scale", "coupled_population", "pca_shape_model", "kpca_shape_model", "model_frame_transform", "ReconstructionOptions",
     "ReconstructionResult", "reconstruct_sequence", "STRATEGIES", "SHAPE_OPTIMISERS",
 ]
 
@@ -166,6 +166,22 @@ def template_model(template: SurfaceMesh, *, n_output: int | None = None, output
         return np.zeros((len(v), 3, 0))
 
     return ShapeModel(template.name, "template", template, np.zeros(0), vertices, jacobian, n_output, output_faces)
+
+
+def shape_from_scale(model: ShapeModel, scale: float, centre=None) -> tuple[np.ndarray, np.ndarray]:
+    """``(z, offset_mm)`` with ``model.vertices(z) + offset ~ c + scale (mean - c)`` (least squares).
+
+    Turns an isotropic scale fitted to the mean shape (e.g. by tracking with Zhang's scale factor
+    about the vertex centroid ``c``) into starting shape coefficients; a pose ``(R, t)`` of the
+    scaled mean becomes the rigid pose ``(R, R offset + t)`` of the new shape.
+    """
+    mean = model.vertices(np.zeros(model.n_params))
+    c = mean.mean(axis=0) if centre is None else np.asarray(centre, float)
+    target = c + float(scale) * (mean - c)
+    j = model.jacobian(np.zeros(model.n_params)).reshape(-1, model.n_params)
+    a = np.hstack([j, np.tile(np.eye(3), (len(mean), 1))])
+    x = np.linalg.lstsq(a, (target - mean).reshape(-1), rcond=None)[0]
+    return x[: model.n_params], x[model.n_params:]
 
 
 def coupled_population(main, *attached):
@@ -301,9 +317,8 @@ class ReconstructionOptions:
         common = dict(contour=self.contour, edge_offset_px=self.edge_offset_px, polarity=self.polarity,
                       spacing_px=self.spacing_px, collision_tolerance_mm=self.collision_tolerance_mm,
                       weights=CostWeights(collision=self.collision_weight))
-        if first:  # biplane: one start (no mirror ambiguity); single-plane: the default starts
-            return self.registration or RegistrationOptions(method="lm", starts="auto" if n_views == 1 else "single",
-                                                            **common)
+        if first:  # one start per frame (a tracked or accepted pose is near); outlier frames get more
+            return self.registration or RegistrationOptions(method="lm", starts="single", **common)
         return self.refine_registration or RegistrationOptions(
             method="lm", starts="single", truncations_px=(10.0, 5.0), depth_search_mm=0.0, inplane_first=False,
             **common)
@@ -544,6 +559,8 @@ class _Driver:
             self.check(z, poses)
             seeds = sorted(good, key=lambda g: abs(g - f))[:2]
             opts = self.o.stage1_options(True, len(self.seq.views[f]))
+            if self.o.registration is None and len(self.seq.views[f]) == 1:
+                opts = replace(opts, starts="auto")  # tilts and out-of-plane mirrors
             for g in seeds:
                 t = time.perf_counter()
                 res = register_frame(named, self.seq.views[f], {n: poses[g][n] for n in self.names}, options=opts,

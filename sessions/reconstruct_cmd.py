@@ -54,6 +54,7 @@ import shutil
 import sys
 import time
 import uuid
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -197,7 +198,8 @@ def _evidence(study, frames) -> dict:
 
 
 def _seed_and_track(study, truth, bones, meshes, progress, cancel):
-    """A synth folder: frame 0 seeded from the truth (moved by SEED_OFFSET), tracked, all accepted."""
+    """A synth folder: frame 0 seeded from the truth (moved by SEED_OFFSET), tracked with the mean
+    shape, all accepted. Returns ``(views, {})``."""
     from recon.pose import Pose
     from recon.reconstruct import ReconstructionOptions
     from recon.track import track_sequence
@@ -220,13 +222,16 @@ def _seed_and_track(study, truth, bones, meshes, progress, cancel):
         to_c[:3, 3], back[:3, 3] = -c, c  # rotate the seed about the bone's centroid
         init[b] = Pose(m @ back @ offset @ to_c)
     opts = ReconstructionOptions().stage1_options(True, len(views[0]))
-    tracked = track_sequence(meshes, lambda f: views[f], frames, init, options=opts, predict="velocity",
+    if len(views[0]) == 1:  # single-plane tracking keeps the tilted and mirrored starts
+        opts = replace(opts, starts="auto")
+    tracked = track_sequence(meshes, lambda f: views[f], frames, init, options=opts, predict="previous",
                              callback=progress, cancel=cancel)
     for b in bones:
         study.save_poses(b, {f: r.poses[b] for f, r in tracked.items()}, "optimised",
                          source="fluorokin reconstruct tracking (mean shape)", who=WHO)
         study.accept(list(tracked), b, who=WHO)
-    return views
+    scales = {}
+    return views, scales
 
 
 def _accepted(study, bones, frames_text, accept_all: bool) -> dict:
@@ -394,7 +399,8 @@ def run_reconstruct(study_path, out, *, bones=("femur", "tibia"), method: str = 
         models = None
         if imported:
             models, model_info = build("template" if method == "lsd" else method)
-            views = _seed_and_track(study, truth, bones, {b: m.template for b, m in models.items()}, progress, cancel)
+            views, _ = _seed_and_track(study, truth, bones, {b: m.template for b, m in models.items()},
+                                            progress, cancel)
         t_track = time.perf_counter() - t_track
         init = _accepted(study, bones, frames, accept_all)
         if views is None:
