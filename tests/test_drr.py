@@ -131,6 +131,13 @@ def test_two_bones_one_drr_and_the_mask_roi(scene):
     # usable in a weighted sum with other energies over the same meshes
     s = EnergySum([("drr", 2.0, two)])
     assert s.evaluate(scene.truth).total == pytest.approx(2.0 * v.total)
+    # entirely outside the field of view: no correlation (cost 1, worse than any fit near the bone)
+    p = scene.truth[0].pose
+    from recon.costs import BoneState
+    from recon.pose import Pose
+
+    away = masked.evaluate([BoneState(Pose.from_rt(p.rotation, p.translation_mm + [2000.0, 0.0, 0.0]))])
+    assert away.scores["NCC"] == 0.0 and away.total == 1.0
 
 
 def test_bad_input_is_refused_clearly():

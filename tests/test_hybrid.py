@@ -295,6 +295,11 @@ def test_bad_input_is_refused_clearly(flat, flat_views):
     with pytest.raises(ValueError, match="no initial pose for femur"):
         register_energy(energy, {"tibia": flat.truth[1]}, names=["femur"])
     assert isinstance(energy.evaluate(flat.truth[:1]), EnergyValue)
+    # a model entirely outside the field of view gets the worst value of every image term, no error
+    p = flat.truth[0].pose
+    away = energy.evaluate([BoneState(Pose.from_rt(p.rotation, p.translation_mm + [2000.0, 0.0, 0.0]))])
+    w = energy.weights
+    assert away.total == pytest.approx(w.edge + w.region + w.homogeneity)
 
 
 def test_energy_benchmark_writes_a_report_and_a_table(tmp_path, population, capsys):
