@@ -371,12 +371,15 @@ def bench_shape_models(runs: int = 5, loo_every: int = 10, bones=("femur", "tibi
     runs = int(runs)
     if runs < 1:
         raise ValueError(f"runs must be at least 1, got {runs}")
+    parts = tuple(parts)
+    if set(parts) - {"3d", "table1"} or not parts:
+        raise ValueError(f"--parts must be 3d and/or table1, got {','.join(parts) or 'none'}")
+    if "table1" in parts and int(table1_frames) < 2:
+        raise ValueError(f"--frames must be at least 2, got {table1_frames}")
+    if "table1" in parts and (not table1_views or set(table1_views) - {1, 2}):
+        raise ValueError(f"--views must be 1, 2 or 1,2, got {table1_views}")
     t0 = time.perf_counter()
     populations = load_population()
-    parts = tuple(parts)
-    unknown = set(parts) - {"3d", "table1"}
-    if unknown or not parts:
-        raise ValueError(f"parts must be 3d and/or table1, got {','.join(parts) or 'none'}")
     sigmas = tuple(kp.PAPER_SIGMAS_MM if sigmas_mm is None else sigmas_mm)
     split = held_out_split(populations["femur"].n_subjects, exclude=populations["femur"].outlier_subjects)
     tables, lsd, results = {}, None, {}
@@ -391,8 +394,6 @@ def bench_shape_models(runs: int = 5, loo_every: int = 10, bones=("femur", "tibi
         n = int(table1_subjects)
         if not 1 <= n <= len(split.test):
             raise ValueError(f"--subjects must be in 1..{len(split.test)} (the held-out subjects), got {n}")
-        if int(table1_frames) < 2:
-            raise ValueError(f"--frames must be at least 2, got {table1_frames}")
         t1 = table1(populations, split.test[:n], frames=int(table1_frames), views=tuple(table1_views),
                     timing_frames=int(timing_frames), echo=echo)
         for v, block in t1["views"].items():

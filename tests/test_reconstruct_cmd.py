@@ -168,3 +168,13 @@ def test_a_missing_study_is_a_clear_error(tmp_path, capsys):
     assert main(["reconstruct", str(tmp_path / "nothing"), "--out", str(tmp_path / "o")]) == 2
     assert "no such study" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--parts", "table2"], "--parts must be 3d and/or table1"),
+    (["--parts", "table1", "--frames", "1"], "--frames must be at least 2"),
+    (["--parts", "table1", "--views", "3"], "--views must be 1, 2 or 1,2"),
+])
+def test_bench_shape_options_are_checked(argv, message, capsys):
+    assert main(["bench", "shape", *argv, "--out", "unused.json"]) == 2
+    assert message in capsys.readouterr().err
