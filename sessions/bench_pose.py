@@ -49,8 +49,11 @@ from the outline median; the fit does not weigh every outline point alike, so th
 under-corrects). Before/after, on sets 1 and 2
 (single-plane, and set 2 biplane) with the default optimiser: no correction
 (``edge_offset_px = 0``), the calibrated edge offset, Zhang's scale factor fitted per frame
-(``fit_scale``, no offset), and Zhang's constant scale factor (the model scaled by the mean
-fitted factor, rigid, no offset).
+(``fit_scale``, no offset), the calibrated offset with the scale fitted too (the check: the
+scale should then come out 1), and Zhang's constant scale factor (the model scaled by the
+mean fitted factor, rigid, no offset). Scaled models are scaled about their vertex centroid
+(mid-shaft for a whole femur), so a scale below 1 also moves the knee end: errors are
+always those of the anatomical origin of the scaled model.
 
 Speed
 -----
@@ -379,6 +382,14 @@ def _edge_bias(subjects, frames, set_no, views, corrected_records, offsets, say)
                 recs[b].append(_record(res, sub.models[b], b, poses[b], secs))
         variants[label] = recs
     variants[f"edge offset femur {off['femur']:g} px, tibia {off['tibia']:g} px (calibrated)"] = corrected_records
+    # the check of the calibration: with the offset, a fitted scale factor should come out 1
+    recs = {b: [] for b in BONES}
+    for k, (si, poses, evs, starts) in enumerate(frames):
+        sub = subjects[si]
+        for b in BONES:
+            res, secs = _register(sub.models[b], b, evs, starts[b], replace(base, edge_offset_px=off[b], fit_scale=True))
+            recs[b].append(_record(res, sub.models[b], b, poses[b], secs))
+    variants["calibrated edge offset + scale factor fitted per frame"] = recs
     # Zhang's constant scale factor: the model scaled about its centroid by the mean fitted factor
     fitted = variants["scale factor fitted per frame (Zhang; offset 0)"]
     lam = {}
