@@ -28,6 +28,13 @@ Seeds
     a range), the seeds inside the range plus the current poses of frames A-1 and B+1 (when
     they have one) start the tracking; A-1 and B+1 are not re-registered.
 
+Optimiser (``--method``)
+    ``auto`` / ``lm`` with :func:`recon.track.tracking_options` (one start, the in-plane stage,
+    one 5 px stage; frames flagged not_converged / poor_fit are retried with the full
+    schedule). ``pattern`` and ``cubic`` use the same schedule; on frames 19-21 of a 40-frame
+    synthetic deep knee bend they took ~3 s and ~40 s of CPU per frame (two bones, loaded
+    machine) and left rotations 3-10 deg off, against ~0.1 s and <= 2.4 deg for lm.
+
 Predictors (``--predict``)
     ``previous`` (the previous frame's result), ``velocity`` (linear extrapolation of the last
     two), ``spline`` (a cubic spline through the seed poses between the first and last seed;
@@ -78,7 +85,10 @@ def add_track_parser(subparsers) -> None:
     p.add_argument("--frames", help="frames to (re-)register, e.g. 0-59 or 10-20,30 (default: all)")
     p.add_argument("--predict", choices=("previous", "velocity", "spline"), default="previous",
                    help="initial guess of each frame (default: %(default)s)")
-    p.add_argument("--method", choices=METHOD_CHOICES, default="auto", help="optimiser (default: %(default)s)")
+    p.add_argument("--method", choices=METHOD_CHOICES, default="auto",
+                   help="optimiser (default: %(default)s). The tracking preset is tuned for auto/lm; pattern and "
+                        "cubic run through it but were 10-100x slower per frame and several degrees off on the "
+                        "synthetic deep knee bend (the sequence flags mark such frames)")
     p.add_argument("--starts", default="single",
                    help="starts per frame: single (default: the prediction only), auto, mirror, or a number")
     p.add_argument("--contour", choices=("outer", "all"), default=None,
