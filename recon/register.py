@@ -189,7 +189,15 @@ class RegistrationOptions:
         with directions recomputed at the previous pass's result (stops early when a pass
         gains less than the relative tolerance).
     pyramid_levels : coarse-to-fine image pyramid: the coarse truncation stages run on edges
-        pooled to 2^-l resolution, l <= pyramid_levels (see the module notes); 0 = off.
+        pooled to 2^-l resolution, l <= pyramid_levels (see the module notes); 0 = off, the
+        default, because 2 did not win everywhere (LM, machine loaded, times are upper bounds):
+        synthetic SSM single-plane 640x480 frames (36 starts each, success = 90 % of visible
+        vertices within 1 px and rotation within 1 deg): flat, issue range 0.83 -> 0.78,
+        twice the range 0.81 -> 0.86 (90th-percentile px 2.1 -> 1.0); attenuated 0.08 -> 0.06
+        (p90 px 6.6 -> 4.7); time per frame the same within noise, +10 % evaluations. Real
+        Kneel_1 (40 runs): 40/40 either way, worst rotation 0.83 -> 0.60 deg, 1.8 -> 1.0 s.
+        Subject0 biplane femoral component: one frame fits its edges 0.06 px worse than the
+        reference (0.51 px RMS), failing tests/test_register_realdata.py's fit check.
     """
 
     method: str = "auto"
