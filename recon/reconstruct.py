@@ -650,31 +650,26 @@ class _Driver:
         return z, as_poses(states), cost, terms, converged
 
     def pattern(self, z, poses, tau, label: str):
-        """The paper's pattern search over the standardised coefficients, poses fixed."""
+        """The paper's pattern search over the standardised coefficients, poses fixed
+        (:func:`recon.search.pattern_search` on the coordinate axes of ``z``)."""
+        from .search import pattern_search
+
         seq = self.seq
-        cost, terms, _ = seq.evaluate(z, poses, tau, jacobian=False)
-        step = np.full(seq.n_shape, float(self.o.pattern_step_sd))
-        polls = 0
-        while polls < int(self.o.max_iterations) * 4 and np.any(step >= self.o.pattern_min_step_sd):
+        terms_of: dict = {}
+
+        def f(x):
             self.check(z, poses)
-            best = None
-            for j in range(seq.n_shape):
-                if step[j] < self.o.pattern_min_step_sd:
-                    continue
-                for sgn in (1.0, -1.0):
-                    trial = z.copy()
-                    trial[j] += sgn * step[j]
-                    c, t, _ = seq.evaluate(trial, poses, tau, jacobian=False)
-                    if c < cost and (best is None or c < best[0]):
-                        best = (c, t, trial, j)
-            polls += 1
-            if best is None:
-                step *= 0.5
-                continue
-            cost, terms, z, j = best
-            step[j] *= 2.0
-            self.report(f"{label} trunc {tau:g}px poll {polls}", z, poses, cost, terms)
-        return z, poses, cost, terms, True
+            c, t, _ = seq.evaluate(x, poses, tau, jacobian=False)
+            terms_of[x.tobytes()] = t
+            return c
+
+        def cb(iteration, x, cost):
+            self.report(f"{label} trunc {tau:g}px poll {iteration}", x, poses, cost, terms_of.get(x.tobytes(), {}))
+
+        res = pattern_search(f, z, float(self.o.pattern_step_sd), tolerances=float(self.o.pattern_min_step_sd),
+                             max_iterations=int(self.o.max_iterations) * 4, callback=cb, cancel=self.cancel)
+        x = np.asarray(res.x, float)
+        return x, poses, float(res.cost), terms_of.get(x.tobytes(), {}), bool(res.converged)
 
 
 def _frame_costs(seq: "_SequenceCost", z, poses, tau) -> dict:

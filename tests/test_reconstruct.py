@@ -171,3 +171,17 @@ def test_no_frames_is_an_error():
     model = pca_shape_model(pca, mesh.faces)
     with pytest.raises(ValueError, match="no frames"):
         reconstruct_sequence({"femur": model}, {}, {})
+
+
+@pytest.mark.network
+def test_the_papers_alternation_with_pattern_search_lowers_the_cost(sequence):
+    f = sorted(sequence["init"])[0]
+    log = ProgressLog()
+    opts = ReconstructionOptions(strategy="alternate", shape_optimiser="pattern", rounds=1, max_iterations=1,
+                                 truncations_px=(5.0,))
+    res = reconstruct_sequence(sequence["models"], {f: sequence["views"][f]}, {f: sequence["init"][f]}, options=opts,
+                               callback=log, stage1=False)
+    polls = [p for p in log.reports if "poll" in p.stage]
+    assert polls and all(p.shape_params is not None for p in polls)
+    assert min(p.cost for p in polls) < log.reports[0].cost  # the first report: the start (mean shape)
+    assert any(np.any(z != 0) for z in res.z.values())
