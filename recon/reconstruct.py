@@ -58,6 +58,24 @@ set :class:`~recon.progress.CancelToken` stops within one iteration, raising
 :class:`~recon.progress.Cancelled` whose ``partial`` is a :class:`ReconstructionResult`
 with the best shape and poses so far (``cancelled=True``).
 
+Measured (2 cores shared with other helpers' benchmarks, load average 11-14: wall times are
+upper bounds; CPU times in brackets)
+--------------------------------------------------------------------------------------------
+* Joint LM against the paper's alternation, the same stage-1 poses (mean shape, truth seeds),
+  held-out subject 26, 3 biplane frames of a 640x480 deep knee bend: joint GN femur 0.46 mm,
+  tibia 5.62 mm, 27 iterations, 20 s (3 s CPU); alternation with a GN shape stage: no progress
+  (26.3 / 23.0 mm = the mean shape: with every pose fixed at the depth that suits the
+  mean-sized bone the shape cannot move), 47 s (10 s CPU). Pattern search: functional (test),
+  40 cost evaluations per sweep over 20 coefficients; not competitive in time.
+* 12-frame deep knee bends of subject 26 from truth seeds, joint: biplane femur 1.4-1.5 mm,
+  tibia 0.64 mm (the fibula in the tibia's model: without it 1.7 mm, the tibia outline locks
+  onto fibula edges); single-plane femur 1.5 mm, tibia 1.5 mm with the extended frames (0-4,
+  where the femur shaft lies along the image) left out as outliers.
+* Through ``fluorokin reconstruct`` (seed + tracking with the mean shape) the single-plane
+  results are much worse and vary with the registration code of the day (one 20-frame case:
+  femur 6.6 then 15.1 mm between two runs while recon/register.py changed underneath): the
+  mean-sized model tracks at the wrong depth and the extension frames go astray.
+
 Viewer / API seam: ``reconstruct_sequence(models, views, init_poses, options=..., callback=...,
 cancel=...) -> ReconstructionResult`` -- models ``{bone: ShapeModel}``, views ``{frame:
 [FrameEvidence per camera]}``, init_poses ``{frame: {bone: Pose}}`` (model -> camera 1).
