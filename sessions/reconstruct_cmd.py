@@ -41,6 +41,12 @@ is refused):
 The meshes are also stored in the session study (``Study.add_shape_result`` with the mesh),
 so the viewer can show them.
 
+Measured (see :mod:`recon.reconstruct` and ``fluorokin bench shape``): lsd on one biplane frame
+of a 320x240 synthetic study moves the mean femur/tibia *away* from the subject over the whole
+bone (eq.-19 RMS 26 -> 62 mm, 23 -> 75 mm; point-to-surface mean 4.0 mm): the deformation only
+constrains what both images see and the similarity alignment rescales the unseen shaft; it is
+not a whole-bone reconstruction method on these short knee views.
+
 Bad input (exit 2, nothing written): no accepted frames, a bone outside the field of view in
 most accepted frames, a study model whose vertex count does not match the shape model.
 """
