@@ -72,8 +72,8 @@ with ``C = 1`` (a collision outweighs every image term together). On the synthet
 ``E_e`` runs from ~0.7 at the true pose to ~0.1 a few pixels off, ``E_r`` from ~0.4 to ~0.1 and
 ``E_h`` (ratio form) from ~0.45 to ~0.9.
 
-Speed: only the box covered by the projections is rendered and filtered. ``python -m
-sessions.bench_energy`` measures ms per evaluation and accuracy against the DRR and edge costs;
+Speed: only the box covered by the projections is rendered and filtered. ``fluorokin bench
+energy`` measures ms per evaluation and accuracy against the DRR and edge costs;
 on this (shared, loaded) 2-core machine one evaluation with the population femur in a 640x480
 frame took 3.3 ms at best (median ~8-16 ms under a load average of 7-11), femur and tibia
 together about twice that.

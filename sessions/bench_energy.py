@@ -14,22 +14,21 @@ cost without the Jacobian, as a derivative-free search sees it):
   articular centroid (x, y in-plane, z depth, mm) and of the rotation about the line of sight
   (deg): median and maximum of the absolute values, evaluations and seconds per registration.
 
-Run ``python -m sessions.bench_energy [--runs N] [--starts K] [--width W --height H] [--out FILE]`` (needs the bone
+Run ``fluorokin bench energy [--runs N] [--starts K] [--width W --height H] [--out FILE]`` (needs the bone
 population, fetched once). Times measured on a shared machine are upper bounds.
 """
 
 from __future__ import annotations
 
-import argparse
 import os
 import platform
 import time
 
 import numpy as np
 
-from .bench import _versions, results_table, time_ms, timing_stats, write_report
+from .bench import _versions, results_table, time_ms, timing_stats
 
-__all__ = ["bench_energy", "format_table", "main"]
+__all__ = ["bench_energy", "format_table"]
 
 
 def _scene(width: int, height: int):
@@ -151,22 +150,3 @@ def format_table(report: dict) -> str:
         lines.append(f"{name:<10}" + "".join(f"{c:>14}" for c in cells)
                      + f"{acc['evaluations']['median']:>10.0f}{acc['seconds']['median']:>8.1f}")
     return "\n".join(lines)
-
-
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m sessions.bench_energy", description=__doc__.splitlines()[0])
-    p.add_argument("--runs", type=int, default=20)
-    p.add_argument("--starts", type=int, default=5)
-    p.add_argument("--width", type=int, default=640)
-    p.add_argument("--height", type=int, default=480)
-    p.add_argument("--out", default="bench-energy.json")
-    args = p.parse_args(argv)
-    report = bench_energy(runs=args.runs, starts=args.starts, width=args.width, height=args.height)
-    write_report(report, args.out)
-    print(format_table(report))
-    print(f"report: {args.out}")
-    return 0
-
-
-if __name__ == "__main__":  # pragma: no cover
-    raise SystemExit(main())

@@ -197,7 +197,7 @@ def test_pattern_search_with_the_hybrid_energy_recovers_a_perturbed_pose(attenua
     rng = np.random.default_rng(0)
     centre = _articular_centre(scene)
     truth = scene.truth[0].pose
-    for _ in range(1):  # more starts: python -m sessions.bench_energy
+    for _ in range(1):  # more starts: fluorokin bench energy
         start = perturbed(scene.truth[0], scene.femur, rng, mm=2.0, deg=3.0)
         log = ProgressLog()
         res = register_energy([energy.with_scale(2.0), energy], [start], method="pattern", callback=log)
@@ -305,10 +305,11 @@ def test_bad_input_is_refused_clearly(flat, flat_views):
 def test_energy_benchmark_writes_a_report_and_a_table(tmp_path, population, capsys):
     import json
 
-    from sessions.bench_energy import main
+    from viewer.cli import main
 
     out = tmp_path / "bench-energy.json"
-    assert main(["--runs", "2", "--starts", "1", "--width", "128", "--height", "96", "--out", str(out)]) == 0
+    assert main(["bench", "energy", "--runs", "2", "--starts", "1", "--width", "128", "--height", "96",
+                 "--out", str(out)]) == 0
     report = json.loads(out.read_text())
     assert set(report["results"]) == {f"{e} {b}" for e in ("hybrid", "drr", "edge") for b in ("femur", "femur+tibia")}
     assert all(r["median_ms"] > 0 and r["target_ms"] is None for r in report["results"].values())

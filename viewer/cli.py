@@ -164,6 +164,11 @@ def cmd_bench(args) -> int:
                                        runs=args.runs, track_frames=args.track_frames, slow_images=args.slow_images,
                                        calibration_images=args.calibration_images, echo=lambda text: print(text, file=sys.stderr, flush=True))
         table = bench_pose.format_table
+    elif args.what == "energy":  # the scalar energies: hybrid (KPCA paper) vs DRR NCC vs edge (issue 3 item 1)
+        from sessions import bench_energy
+
+        report = bench_energy.bench_energy(runs=args.runs, starts=args.starts, width=args.width, height=args.height)
+        table = bench_energy.format_table
     else:  # "session": argparse restricts the choices
         from sessions import bench_session
 
@@ -269,7 +274,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_overlay)
 
     p = sub.add_parser("bench", help="benchmarks: a readable table and a JSON report")
-    p.add_argument("what", choices=["render", "session", "shape", "markers", "viewer", "pose"])
+    p.add_argument("what", choices=["render", "session", "shape", "markers", "viewer", "pose", "energy"])
     p.add_argument("--runs", type=int, default=None, help="repetitions (default: 20; viewer: 5)")
     p.add_argument("--client", choices=["auto", "chromium", "none"], default="auto",
                    help="viewer: a headless Chromium tab receives the updates (auto: when installed)")
@@ -286,6 +291,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--subjects", type=int, default=5, help="shape: held-out subjects in Table 1 (default 5)")
     p.add_argument("--frames", type=int, default=60, help="shape: frames per Table 1 sequence (default 60)")
     p.add_argument("--parts", help="shape: 3d and/or table1 (default both)")
+    p.add_argument("--starts", type=int, default=5, help="energy: perturbed starts per energy (default 5)")
+    p.add_argument("--width", type=int, default=640, help="energy: synthetic frame width (default 640)")
+    p.add_argument("--height", type=int, default=480, help="energy: synthetic frame height (default 480)")
     p.add_argument("--out", help="JSON report path (default: bench-WHAT.json)")
     p.set_defaults(func=cmd_bench)
     from sessions.session_cli import add_session_parser
