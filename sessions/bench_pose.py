@@ -442,15 +442,17 @@ def _speed(subject: _Subject, cams, frames: int, runs: int, offsets: dict, seed:
     # -- re-register a frame from its neighbour's pose, one bone at a time
     picks = np.unique(np.linspace(1, frames - 1, min(max(int(runs), 1), frames - 1)).round().astype(int))
     per_bone = {b: [] for b in BONES}
+    cpu_bone = {b: [] for b in BONES}
     err_bone = {b: [] for b in BONES}
     for k in picks:
         ev = frame_evidence(images[k], cam)
         for b in BONES:
             start = Pose(mot.poses(k - 1)[b])
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             res = register_frame({b: subject.models[b]}, [ev], {b: start},
                                  options=replace(opts, edge_offset_px=per_bone_offset[b]))
             per_bone[b].append((time.perf_counter() - t0) * 1e3)
+            cpu_bone[b].append((time.process_time() - c0) * 1e3)
             err_bone[b].append(pose_errors(res.poses[b], mot.poses(k)[b]).tolist())
     say(f"neighbour re-registration: {len(picks)} frames per bone")
     # -- track the whole sequence, both bones jointly
@@ -463,9 +465,10 @@ def _speed(subject: _Subject, cams, frames: int, runs: int, offsets: dict, seed:
         return [ev]
 
     init = {b: Pose(mot.poses(0)[b]) for b in BONES}
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     results = track_sequence(subject.models, views_for, range(frames), init, options=opts)
     track_s = time.perf_counter() - t0
+    track_cpu_s = time.process_time() - c0
     terr = {b: np.array([pose_errors(results[f].poses[b], mot.poses(f)[b]) for f in range(frames)]) for b in BONES}
     say(f"tracking {frames} frames, two bones: {track_s:.1f} s")
     return {
@@ -474,7 +477,9 @@ def _speed(subject: _Subject, cams, frames: int, runs: int, offsets: dict, seed:
         "neighbour_ms": {b: timing_stats(np.array(v), POSE_TARGETS["neighbour_reregistration_median_ms_per_bone"])
                          for b, v in per_bone.items()},
         "neighbour_errors": {b: _max_abs(np.array(v)) for b, v in err_bone.items()},
+        "neighbour_cpu_median_ms": {b: float(np.median(v)) for b, v in cpu_bone.items()},
         "track_s": track_s,
+        "track_cpu_s": track_cpu_s,
         "track_target_s": POSE_TARGETS["track_120_frames_two_bones_s"] * frames / 120.0,
         "track_evidence_s": float(np.sum(ev_ms) / 1e3),
         "track_frames_flagged": int(sum(bool(r.flags) for r in results.values())),
@@ -795,14 +800,15 @@ def format_table(report: dict) -> str:
             e = sp["neighbour_errors"][b]
             lines.append(f"| re-register from the neighbour's pose, {b} | {st['median_ms']:.1f} ms | {st['p90_ms']:.1f} ms | "
                          f"{st['target_ms']:g} ms | {'yes' if st['meets_target'] else '**NO**'} | "
-                         f"{e['max_translation_mm']:.2f} mm, {e['max_rotation_deg']:.2f} deg |")
+                         f"{e['max_translation_mm']:.2f} mm, {e['max_rotation_deg']:.2f} deg; CPU time median "
+                         f"{sp.get('neighbour_cpu_median_ms', {}).get(b, math.nan):.1f} ms |")
         e = sp["track_errors"]
         lines.append(f"| track {sp['frames']} frames, femur + tibia jointly | {sp['track_s']:.1f} s total "
                      f"({sp['track_evidence_s']:.1f} s edge evidence) | | {sp['track_target_s']:g} s | "
                      f"{'yes' if sp['track_s'] <= sp['track_target_s'] else '**NO**'} | femur "
                      f"{e['femur']['max_translation_mm']:.2f} mm, {e['femur']['max_rotation_deg']:.2f} deg; tibia "
                      f"{e['tibia']['max_translation_mm']:.2f} mm, {e['tibia']['max_rotation_deg']:.2f} deg; "
-                     f"{sp['track_frames_flagged']} frames flagged |")
+                     f"{sp['track_frames_flagged']} frames flagged; CPU time {sp.get('track_cpu_s', math.nan):.1f} s |")
         lines.append("")
     header = ["Registration wall time per bone and frame (ms)"]
     lines += ["## Timings", "", "```", results_table(report, header, first_column="set_views method bone"), "```"]
