@@ -269,8 +269,13 @@ def _accepted(study, bones, frames_text, accept_all: bool) -> dict:
 
 
 def _field_of_view(meshes, views, init, bones) -> list:
-    """Frames where every bone is in view; a bone out of view in most frames is an error."""
+    """Frames where every bone is in view; a bone out of view in most frames is an error.
+
+    ``meshes``: per bone a :class:`recon.mesh.SurfaceMesh` or a :class:`recon.reconstruct.ShapeModel`
+    (its mean template)."""
     from recon.costs import BoneState, visible_fraction
+
+    meshes = {b: getattr(m, "template", m) for b, m in meshes.items()}
 
     out_of_view = {b: [] for b in bones}
     for f, poses in init.items():
