@@ -35,6 +35,18 @@ Caveat: the population's subjects are 10-mode PCA reconstructions, so linear PCA
 components rebuilds held-out subjects almost exactly (what remains is the rigid
 alignment's residue); the component sweep is the informative part.
 
+Measured Table 1 (``fluorokin bench shape --parts table1 --subjects 5 --frames 20 --views 1``
+and ``--views 2``, ``--track-frames 120``; 2 cores shared with other helpers' benchmarks, load
+average 7-14, so every time is an upper bound; 20 frames instead of 60 to fit the session)
+--------------------------------------------------------------------------------------------
+* Single-plane, subjects 26/147/163/198/230: femur 15.1/13.6/19.8/10.9/13.8 mm (14.65 ± 3.29),
+  tibia 19.1/17.4/16.2/3.6/11.1 mm (13.47 ± 6.30); target 1.0 mm MISSED by more than 10x.
+  186-1463 s per run. The mean-shape tracking of 20 sparse frames (6 deg of flexion apart)
+  loses frames; the reconstruction cannot recover from wrong poses.
+* Biplane: only subject 26 finished (femur 3.91 mm, tibia 3.20 mm, 965 s); target 0.8 mm missed.
+* 120-frame two-bone single-plane run (subject 26): 2667 s wall (tracking 1831 s), target 180 s
+  MISSED by 15x on the loaded machine; femur 1.81 mm, tibia 9.77 mm (denser frames track better).
+
 Measured (full run, ``loo_every=1``: 314 folds; 2 busy cores, 19 min)
 --------------------------------------------------------------------
 * Compactness: PCA's first mode (size) holds 99.6 % (femur) / 99.7 % (tibia) of the
