@@ -98,7 +98,7 @@ def test_bench_shape_report_small(population, tmp_path, monkeypatch, capsys):
     from viewer.cli import main
 
     report = bench_shape_models(runs=1, loo_every=100, bones=("tibia",), sigmas_mm=(70.0,), laplacian_subjects=1,
-                                fit_subjects=1, timings=False, maps_dir=tmp_path)
+                                fit_subjects=1, timings=False, maps_dir=tmp_path, parts=("3d",))
     for key in ("machine", "library_versions", "runs", "results", "shape_models", "laplacian"):
         assert key in report
     t = report["shape_models"]["tibia"]
@@ -114,7 +114,9 @@ def test_bench_shape_report_small(population, tmp_path, monkeypatch, capsys):
     json.loads(write_report(report, tmp_path / "bench-shape.json").read_text())
 
     # `fluorokin bench shape` dispatches to bench_shape_models (patched here: the full run takes minutes)
-    monkeypatch.setattr(bench_shape, "bench_shape_models", lambda runs: report)
-    assert main(["bench", "shape", "--runs", "1", "--out", str(tmp_path / "cli.json")]) == 0
+    seen = {}
+    monkeypatch.setattr(bench_shape, "bench_shape_models", lambda **kw: seen.update(kw) or report)
+    assert main(["bench", "shape", "--runs", "1", "--parts", "3d", "--out", str(tmp_path / "cli.json")]) == 0
+    assert seen["runs"] == 1 and seen["parts"] == ("3d",)
     assert json.loads((tmp_path / "cli.json").read_text())["benchmark"] == "shape"
     assert "Laplacian template deformation" in capsys.readouterr().out
