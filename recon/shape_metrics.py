@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .shape_data import apply_transform, similarity_transform, surface_rms
+from .shape_data import apply_transform, surface_rms
 from .surface_distance import closest_points_on_triangles, point_to_surface
 
 __all__ = ["surface_rms", "p2s_stats", "signed_distance_map", "rigid_superimpose", "best_fit",

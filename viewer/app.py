@@ -31,7 +31,6 @@ Nothing blocks the server's event loop.
 
 from __future__ import annotations
 
-import io
 import logging
 import tempfile
 import threading
