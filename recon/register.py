@@ -607,7 +607,21 @@ def _pattern_stage(cost: FrameCost, states, run: _Run, options: RegistrationOpti
         with np.errstate(divide="ignore"):
             caps = np.minimum(caps, np.minimum(options.max_step_rad / rot, options.max_step_mm / tr))
     base = max(math.sqrt(max(lin.cost, 0.0)), 1e-4)
-    seen = {np.zeros(cost.n_params).tobytes(): lin}
+    objective, report, seen = _search_objective(cost, states, run, stage)
+    seen[np.zeros(cost.n_params).tobytes()] = lin
+    res = pattern_search(objective, np.zeros(cost.n_params), 0.5 * base, tolerances=(1e-3 if final else 1e-2) * base,
+                         directions=dirs, max_steps=caps, max_evaluations=None,
+                         max_iterations=options.max_iterations * 4, callback=report)
+    return seen[res.x.tobytes()], res.converged
+
+
+def _search_objective(cost: FrameCost, states, run: _Run, stage: str, *, scale: float = 1.0):
+    """``(objective, report, seen)`` for a derivative-free search (:mod:`recon.search`) over the
+    local step ``x`` from ``states``: ``objective(x)`` is ``scale`` times the frame cost at the
+    stepped states (inf where :meth:`_Run.admissible` refuses them; the cancel token is checked
+    first), every evaluation's linearisation is kept in ``seen`` by ``x``'s bytes, and
+    ``report`` relays a search iteration to the run's progress."""
+    seen: dict = {}
 
     def objective(x):
         run.check()
@@ -617,15 +631,12 @@ def _pattern_stage(cost: FrameCost, states, run: _Run, options: RegistrationOpti
         trial = cost.linearise(trial_states, jacobian=False)
         run.evaluations += 1
         seen[x.tobytes()] = trial
-        return trial.cost
+        return scale * trial.cost
 
     def report(_iteration, x, _value):
         run.note(seen[x.tobytes()], stage)
 
-    res = pattern_search(objective, np.zeros(cost.n_params), 0.5 * base, tolerances=(1e-3 if final else 1e-2) * base,
-                         directions=dirs, max_steps=caps, max_evaluations=None,
-                         max_iterations=options.max_iterations * 4, callback=report)
-    return seen[res.x.tobytes()], res.converged
+    return objective, report, seen
 
 
 def _cubic_basis(cost: FrameCost, states, camera) -> tuple[np.ndarray, np.ndarray]:
@@ -711,21 +722,7 @@ def _cubic_pass(cost: FrameCost, start: Linearisation, run: _Run, options, stage
     from .search import cubic_fit_search
 
     states = list(start.states)
-    seen: dict = {}
-
-    def objective(x):
-        run.check()
-        trial_states = cost.step(states, x)
-        if not run.admissible(trial_states):
-            return math.inf
-        lin = cost.linearise(trial_states, jacobian=False)
-        run.evaluations += 1
-        seen[x.tobytes()] = lin
-        return tau * tau * lin.cost
-
-    def report(_iteration, x, _value):
-        run.note(seen[x.tobytes()], stage)
-
+    objective, report, seen = _search_objective(cost, states, run, stage, scale=tau * tau)  # cost in px^2
     if options.cubic_directions == "pose":
         basis, kind = _cubic_basis(cost, states, cost.views[0].camera)
         dirs = basis.T
