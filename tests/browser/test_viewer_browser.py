@@ -20,6 +20,15 @@ def _frame(app, page, frame: int) -> None:
     page.wait_for_timeout(300)
 
 
+def _saved(app, frame: int) -> dict:
+    """What the study holds as optimised poses of ``frame``: revision and matrix per bone (None: none)."""
+    out = {}
+    for b in app.bones:
+        rec = app.study.pose(frame, b, "optimised")
+        out[b] = None if rec is None else (rec.revision, rec.pose.matrix.tobytes())
+    return out
+
+
 def _button(page, name: str, exact: bool = True):
     return page.get_by_role("button", name=name, exact=exact)
 
@@ -130,7 +139,7 @@ def test_cancel_stops_the_optimiser_within_one_iteration(app, page, shot):
     app.g_starts.value = "mirror"                  # more starts: a run long enough to cancel from the browser
     try:
         for attempt in range(3):                   # a run can finish before the click arrives: try again
-            before = {b: app.study.pose(7, b, "optimised") for b in app.bones}
+            before = _saved(app, 7)
             previous = app.last_run
             _button(page, "Optimise this frame").click()
             wait_until(lambda: app.run is not None or app.last_run is not previous, 10, interval=0.005,
@@ -154,8 +163,7 @@ def test_cancel_stops_the_optimiser_within_one_iteration(app, page, shot):
     # target: `fluorokin bench viewer` measures cancel->stopped; here only a bound no loaded machine misses.
     stop_ms = 1e3 * (done.finished_at - done.cancel_requested_at)
     assert stop_ms < 1000.0, stop_ms
-    after = {b: app.study.pose(7, b, "optimised") for b in app.bones}
-    assert after == before                         # nothing saved
+    assert _saved(app, 7) == before                # nothing saved
     page.get_by_text("after Cancel").first.wait_for(timeout=10_000)
     shot()
 
