@@ -1082,14 +1082,17 @@ class FluorokinApp:
                 return None
             run = RunState(kind, frame, bones, CancelToken(), {b: self.poses[b] for b in bones},
                            frames_total=len(frames), options=self.registration_options())
-            self._worker_thread = threading.Thread(target=self._worker, args=(run, frames),
-                                                   name="fluorokin-optimise", daemon=True)
+            worker = threading.Thread(target=self._worker, args=(run, frames), name="fluorokin-optimise",
+                                      daemon=True)
+            # started before it is published: whoever sees ``self.run`` can join the thread. The worker's
+            # bookkeeping (_finish_run) takes this lock, so it cannot overtake the lines below.
+            worker.start()
+            self._worker_thread = worker
             self.run = run
             self._set_editing_enabled(False)
             self.g_progress.value = 0.0
             self.g_progress.animated = True
             self.g_run_info.content = f"starting {kind} ..."
-            self._worker_thread.start()
         return run
 
     def registration_options(self):
