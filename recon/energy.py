@@ -28,7 +28,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .camera import Camera
-from .costs import BoneState, FrameCost, model_centre
+from .costs import BoneState, FrameCost, _box_corners, model_centre
 from .mesh import SurfaceMesh
 
 __all__ = ["EnergyValue", "EnergySum", "FrameCostEnergy", "projection_roi", "crop_camera", "render_in_roi", "Roi",
@@ -128,15 +128,6 @@ class Roi:
         x1 = max(self.x0 + self.width, other.x0 + other.width)
         y1 = max(self.y0 + self.height, other.y0 + other.height)
         return Roi(x0, y0, x1 - x0, y1 - y0)
-
-
-def _box_corners(mesh: SurfaceMesh) -> np.ndarray:
-    cached = mesh.__dict__.get("_energy_corners")
-    if cached is None:
-        lo, hi = mesh.bounding_box_mm
-        cached = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-        mesh.__dict__["_energy_corners"] = cached
-    return cached
 
 
 def projection_roi(mesh: SurfaceMesh, state: BoneState, camera: Camera, margin_px: float = 0.0) -> Roi:

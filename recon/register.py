@@ -485,17 +485,23 @@ def _limit_step(delta: np.ndarray, k: int, max_rad: float, max_mm: float) -> np.
     return delta
 
 
+def _sight_axes(state: BoneState, centre_model, camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Unit vectors (world frame): ``a`` along the line of sight from ``camera``'s source through the
+    bone's centroid, and ``u1``, ``u2`` across it (a right-handed triple with ``a``)."""
+    a = state.pose.apply(np.asarray(centre_model, float)[None])[0] - camera.source_position_mm
+    a /= np.linalg.norm(a)
+    u1 = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u1 /= np.linalg.norm(u1)
+    return a, u1, np.cross(a, u1)
+
+
 def _inplane_basis(cost: FrameCost, states, camera) -> np.ndarray:
     """Columns spanning the in-plane DOFs of every bone in ``camera``: rotation about the line of
     sight through the centroid and the two translations across it (Fregly: in-plane first)."""
     k = cost.n_per_bone
     basis = np.zeros((cost.n_params, 3 * len(states)))
     for b, (state, c) in enumerate(zip(states, cost.centres)):
-        a = state.pose.apply(np.asarray(c, float)[None])[0] - camera.source_position_mm
-        a /= np.linalg.norm(a)
-        u1 = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
-        u1 /= np.linalg.norm(u1)
-        u2 = np.cross(a, u1)
+        a, u1, u2 = _sight_axes(state, c, camera)
         basis[b * k:b * k + 3, 3 * b] = a
         basis[b * k + 3:b * k + 6, 3 * b + 1] = u1
         basis[b * k + 3:b * k + 6, 3 * b + 2] = u2
@@ -653,11 +659,7 @@ def _cubic_basis(cost: FrameCost, states, camera) -> tuple[np.ndarray, np.ndarra
     nb = len(states)
     inplane, outplane, scale = [], [], []
     for b, (state, c) in enumerate(zip(states, cost.centres)):
-        a = state.pose.apply(np.asarray(c, float)[None])[0] - camera.source_position_mm
-        a /= np.linalg.norm(a)
-        u1 = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
-        u1 /= np.linalg.norm(u1)
-        u2 = np.cross(a, u1)
+        a, u1, u2 = _sight_axes(state, c, camera)
 
         def col(rot=None, tr=None, sc=False):
             v = np.zeros(cost.n_params)
