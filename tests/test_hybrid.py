@@ -317,4 +317,6 @@ def test_energy_benchmark_writes_a_report_and_a_table(tmp_path, population, caps
     assert report["accuracy"]["drr"]["x_mm"]["median"] >= 0
     table = capsys.readouterr().out
     assert "hybrid femur+tibia" in table and "registration from 1 starts" in table
+    assert main(["bench", "energy", "--starts", "0", "--out", str(tmp_path / "no.json")]) == 2
+    assert "--starts must be at least 1" in capsys.readouterr().err and not (tmp_path / "no.json").exists()
 

@@ -167,6 +167,11 @@ def cmd_bench(args) -> int:
     elif args.what == "energy":  # the scalar energies: hybrid (KPCA paper) vs DRR NCC vs edge (issue 3 item 1)
         from sessions import bench_energy
 
+        if args.starts < 1:
+            raise CommandError(f"--starts must be at least 1, got {args.starts}")
+        if args.width < 32 or args.height < 32:
+            raise CommandError(f"--width and --height must be at least 32 px, got {args.width}x{args.height}")
+
         report = bench_energy.bench_energy(runs=args.runs, starts=args.starts, width=args.width, height=args.height)
         table = bench_energy.format_table
     else:  # "session": argparse restricts the choices
