@@ -89,7 +89,7 @@ from .pose import Pose
 from .render import occluding_contour, silhouette_mask
 
 __all__ = [
-    "FrameEvidence", "frame_evidence", "evidence_level", "BoneState", "apply_step", "model_centre",
+    "FrameEvidence", "frame_evidence", "evidence_level", "BoneState", "apply_step", "model_centre", "visible_centre",
     "contour_points_model", "contour_sample", "ContourSample", "CONTOURS", "project_with_jacobian", "edge_distance_residuals", "edge_line_residuals", "edge_polarity", "matched_residuals",
     "CollisionPenalty", "CostWeights", "FrameCost", "Linearisation", "DEFAULT_TRUNCATIONS_PX",
 ]
@@ -389,6 +389,27 @@ def model_centre(mesh: SurfaceMesh) -> np.ndarray:
         cached.setflags(write=False)
         mesh.__dict__["_costs_centre"] = cached
     return cached
+
+
+def visible_centre(mesh: SurfaceMesh, state: BoneState, cameras) -> np.ndarray:
+    """The centroid (model frame, mm) of the vertices that project inside at least one camera's
+    image at ``state``; the vertex centroid when none does or no camera is given.
+
+    Registration turns a bone about this point: a long bone's vertex centroid lies far up its
+    shaft, often outside the field of view, and rotating about it swings the visible part
+    sideways, a rotation-translation coupling the optimisers follow badly (see
+    :mod:`recon.register` and :func:`recon.energy.register_energy`)."""
+    if not cameras:
+        return np.asarray(model_centre(mesh), float)
+    world = state.world_points(mesh.vertices, model_centre(mesh))
+    seen = np.zeros(mesh.n_vertices, bool)
+    for cam in cameras:
+        uv = cam.project(world)
+        seen |= np.all(np.isfinite(uv), axis=1) & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & \
+            (uv[:, 0] <= cam.width - 1) & (uv[:, 1] <= cam.height - 1)
+    if seen.sum() < 3:
+        return np.asarray(model_centre(mesh), float)
+    return mesh.vertices[seen].mean(axis=0)
 
 
 def apply_step(state: BoneState, step, centre_model, *, scale_bounds=(0.5, 2.0)) -> BoneState:
@@ -1046,7 +1067,8 @@ class FrameCost:
     reject_sigma : outlier rejection of the matched term (Zhang: 3).
     contour : "outer" (the silhouette outline only) or "all" (with internal contours);
         see :func:`contour_sample`.
-    edge_offset_px : where image edges lie relative to the true outline, in px, positive
+    edge_offset_px : (one number, or one per mesh: a bone and an implant differ) where image
+        edges lie relative to the true outline, in px, positive
         inward (the edge-bias correction: a blurred projection of a rounded object has its
         steepest gradient inside the outline, so fitting edges shrinks the silhouette and
         pushes the model away from the source). Outline points are compared with the
@@ -1065,13 +1087,15 @@ class FrameCost:
         left out of the edge term the same way (bones reach beyond the field of view);
         "penalise": they cost the maximum. Either way, when fewer than ``MIN_VISIBLE_POINTS``
         (40) of a group's points remain, all of them count.
+    centres : per mesh, the model point (mm) rotations and scale are applied about (default
+        :func:`model_centre`, the vertex centroid; registration passes :func:`visible_centre`).
     """
 
     def __init__(self, meshes: Sequence[SurfaceMesh], views: Sequence[FrameEvidence], truncation_px: float, *,
                  weights: CostWeights = CostWeights(), spacing_px: float = 2.0, fit_scale: bool = False,
                  collision: CollisionPenalty | None = None, reject_sigma: float | None = 3.0,
                  contour: str = "outer", edge_offset_px: float = 0.0, edge_model: str = "auto",
-                 polarity=0, occlusion: bool = True, outside_view: str = "ignore"):
+                 polarity=0, occlusion: bool = True, outside_view: str = "ignore", centres=None):
         if outside_view not in ("ignore", "penalise"):
             raise ValueError(f"outside_view must be 'ignore' or 'penalise', got {outside_view!r}")
         self.outside_view = outside_view
@@ -1087,9 +1111,15 @@ class FrameCost:
         elif edge_model == "line" and not all(v.has_subpixel for v in views):
             raise ValueError("the line edge model needs evidence built with the image gradient (frame_evidence)")
         self.edge_model = edge_model
-        if not np.isfinite(edge_offset_px):
+        n_meshes = len(meshes)
+        offsets = np.broadcast_to(np.asarray(edge_offset_px, float), (n_meshes,)) \
+            if np.ndim(edge_offset_px) == 0 or len(edge_offset_px) == n_meshes else None
+        if offsets is None:
+            raise ValueError(f"give one edge offset, or one per mesh ({n_meshes}), got {edge_offset_px!r}")
+        if not np.all(np.isfinite(offsets)):
             raise ValueError(f"edge offset must be a finite number of pixels, got {edge_offset_px}")
-        self.edge_offset_px = float(edge_offset_px)
+        self.edge_offsets_px = [float(o) for o in offsets]
+        self.edge_offset_px = self.edge_offsets_px[0] if len(set(self.edge_offsets_px)) == 1 else None
         if contour not in CONTOURS:
             raise ValueError(f"contour must be one of {CONTOURS}, got {contour!r}")
         self.contour = contour
@@ -1103,7 +1133,12 @@ class FrameCost:
         self.fit_scale = bool(fit_scale)
         self.collision = collision if (collision is not None and weights.collision > 0 and len(self.meshes) == 2) else None
         self.reject_sigma = reject_sigma
-        self.centres = [model_centre(m) for m in self.meshes]
+        if centres is None:
+            self.centres = [model_centre(m) for m in self.meshes]
+        else:
+            self.centres = [np.asarray(c, float).reshape(3) for c in centres]
+            if len(self.centres) != len(self.meshes):
+                raise ValueError(f"give one centre per mesh: {len(self.centres)} for {len(self.meshes)} meshes")
         self.n_per_bone = 7 if self.fit_scale else 6
         self._mask_caches: dict = {}  # shared by with_truncation copies: same meshes and views
         self.n_params = self.n_per_bone * len(self.meshes)
@@ -1130,7 +1165,7 @@ class FrameCost:
         for b, (mesh, state) in enumerate(zip(self.meshes, states)):
             for v, ev in enumerate(self.views):
                 points[b, v] = contour_sample(mesh, state, ev.camera, self.spacing_px, contour=self.contour,
-                                              classify=(self.edge_offset_px != 0.0 or self.polarity[v] != 0
+                                              classify=(self.edge_offsets_px[b] != 0.0 or self.polarity[v] != 0
                                                         or (self.occlusion and len(self.meshes) == 2)),
                                               mask_cache=self._mask_caches.setdefault((b, v), {}))
         return self._evaluate(states, points, None, jacobian)
@@ -1183,8 +1218,8 @@ class FrameCost:
             n_points[b, v] = len(pts)
             n = max(len(pts), 1)
             uv, juv = project_with_jacobian(pts, state, self.centres[b], ev.camera)
-            if self.edge_offset_px != 0.0 and len(pts):
-                uv = uv - self.edge_offset_px * sample.outward_px
+            if self.edge_offsets_px[b] != 0.0 and len(pts):
+                uv = uv - self.edge_offsets_px[b] * sample.outward_px
             juv = juv[:, :, :k] if jacobian else None
             group_norm = math.sqrt(n * self.n_groups)
             if w.edge > 0:

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .camera import Camera
-from .costs import BoneState, FrameCost, _box_corners, model_centre
+from .costs import BoneState, FrameCost, _box_corners, model_centre, visible_centre
 from .mesh import SurfaceMesh
 
 __all__ = ["EnergyValue", "EnergySum", "FrameCostEnergy", "projection_roi", "crop_camera", "render_in_roi", "Roi",
@@ -295,22 +295,6 @@ def energy_cameras(energy) -> list:
         return list(cams)
     views = getattr(energy, "views", None) or []
     return [v.camera for v in views if hasattr(v, "camera")]
-
-
-def visible_centre(mesh: SurfaceMesh, state: BoneState, cameras) -> np.ndarray:
-    """The centroid (model frame, mm) of the vertices that project inside at least one camera's
-    image at ``state``; the vertex centroid when none does or no camera is given."""
-    if not cameras:
-        return np.asarray(model_centre(mesh), float)
-    world = state.world_points(mesh.vertices, model_centre(mesh))
-    seen = np.zeros(mesh.n_vertices, bool)
-    for cam in cameras:
-        uv = cam.project(world)
-        seen |= np.all(np.isfinite(uv), axis=1) & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & \
-            (uv[:, 0] <= cam.width - 1) & (uv[:, 1] <= cam.height - 1)
-    if seen.sum() < 3:
-        return np.asarray(model_centre(mesh), float)
-    return mesh.vertices[seen].mean(axis=0)
 
 
 def register_energy(energy, init, *, method: str = "pattern", names=None, steps=(2.0, 2.0, 2.0, 1.0, 1.0, 2.0),

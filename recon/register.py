@@ -16,7 +16,11 @@ Schedule of one start
    tens of pixels in camera 2.
 2. One view: an LM stage in the in-plane DOFs only (rotation about the line of sight,
    translation across it; Fregly orders his search the same way), so that an in-plane
-   offset is not absorbed by out-of-plane rotation.
+   offset is not absorbed by out-of-plane rotation; then the same depth search, which in
+   one view only resizes the projection (``single_depth_search``).
+
+Every bone turns about the centroid of its part inside the field of view at the initial pose
+(``rotation_centre``), not about a long bone's far-away vertex centroid.
 3. LM (or pattern search) at each truncation of ``truncations_px``: (20, 10, 5) px for one
    view, (60, 20, 10, 5) px for two.
 
@@ -117,7 +121,7 @@ from scipy.spatial.transform import Rotation
 
 from .costs import (
     DEFAULT_TRUNCATIONS_PX, BoneState, CollisionPenalty, CostWeights, FrameCost, FrameEvidence, Linearisation,
-    contour_sample, edge_polarity, evidence_level, model_centre, project_with_jacobian, visible_fraction,
+    contour_sample, edge_polarity, evidence_level, model_centre, project_with_jacobian, visible_centre, visible_fraction,
 )
 from .features import sample_map
 from .mesh import SurfaceMesh
@@ -145,7 +149,8 @@ class RegistrationOptions:
     weights : :class:`recon.costs.CostWeights` (edge, matched, collision).
     spacing_px : contour sample spacing in the image.
     contour : "outer" (silhouette outline; implants) or "all" (with internal contours).
-    edge_offset_px : edge-bias correction, px inward (see :class:`recon.costs.FrameCost`). The
+    edge_offset_px : edge-bias correction, px inward (see :class:`recon.costs.FrameCost`), one
+        number or a mapping ``model name -> px`` (a bone and an implant differ). The
         default 0.5 px was measured on the real implants (the steepest gradient lies 0.3-0.9 px
         inside the reference outlines); issue 3 item 6 calibrates it on synthetic images.
     edge_model : "auto", "line" or "distance" (see :class:`recon.costs.FrameCost`).
@@ -175,9 +180,23 @@ class RegistrationOptions:
     min_inlier_fraction : flag "poor_fit" when fewer contour samples end within the final
         truncation of an edge (per bone and view).
     collision_tolerance_mm : penetration allowed before the collision term acts.
-    depth_search_mm, depth_step_mm : two views only: before the given start's first stage,
+    depth_search_mm, depth_step_mm : two views: before the given start's first stage,
         each bone is slid along camera 1's line of sight by up to +/- ``depth_search_mm`` and
-        put where the coarsest cost is lowest (0: no search).
+        put where the coarsest cost is lowest (0: no search). One view: the same search after
+        the in-plane stage when ``single_depth_search`` (there the slide changes only the size
+        of the projection; it catches starts whose depth is tens of mm off, which the coarse
+        LM stage otherwise follows further off along the flat depth valley: synthetic set 2,
+        30 attenuated random-pose frames, 2 of the femur's 6 gross failures).
+    single_depth_search : see ``depth_search_mm`` (on by default; the tracking preset of
+        :mod:`recon.track` turns it off, a neighbour's depth being the better guess).
+    rotation_centre : "visible" (default): each bone turns (and scales) about the centroid of
+        its vertices that project into the images at the initial pose
+        (:func:`recon.costs.visible_centre`); "centroid": about the vertex centroid. A whole
+        femur's centroid lies ~140 mm up its shaft, often outside the field of view, and
+        rotating about it swings the condyles sideways, a coupling that the Marquardt-scaled
+        LM and its step limits follow badly. Measured (``fluorokin bench pose`` set 2, single
+        plane, 30 attenuated Fregly random-knee frames, femur alone, ``auto``): gross failures
+        6 -> 2, and without them the precision of y 0.34 -> 0.10 mm and rx 0.90 -> 0.36 deg.
     max_travel_mm : a step that takes a bone's centroid further than this from where the
         registration started is refused (guards against running away along the flat depth
         direction when the model has lost the edges).
@@ -205,7 +224,7 @@ class RegistrationOptions:
     weights: CostWeights = CostWeights()
     spacing_px: float = 2.0
     contour: str = "outer"
-    edge_offset_px: float = 0.5
+    edge_offset_px: float | Mapping = 0.5
     edge_model: str = "auto"
     polarity: str | int = 1
     coarse_edge_model: str | None = None
@@ -230,6 +249,8 @@ class RegistrationOptions:
     max_travel_mm: float = 150.0
     depth_search_mm: float = 40.0
     depth_step_mm: float = 2.0
+    single_depth_search: bool = True
+    rotation_centre: str = "visible"
     cubic_directions: str = "hessian"
     cubic_noise_px2: float = 1.0
     cubic_passes: int = 3
@@ -242,6 +263,8 @@ class RegistrationOptions:
         if self.truncations_px is not None and (not self.truncations_px
                                                 or any(not (float(t) > 0) for t in self.truncations_px)):
             raise ValueError(f"truncations must be positive pixel distances, got {self.truncations_px}")
+        if self.rotation_centre not in ("visible", "centroid"):
+            raise ValueError(f"unknown rotation_centre {self.rotation_centre!r} (visible or centroid)")
         if isinstance(self.starts, str) and self.starts not in ("auto", "single", "mirror", "grid64"):
             raise ValueError(f"unknown starts {self.starts!r} (auto, single, mirror, grid64 or a number)")
         if not isinstance(self.starts, str) and int(self.starts) < 0:
@@ -341,16 +364,18 @@ def _with_rotation_about_centre(state: BoneState, centre_model, rotation_world: 
 
 
 def mirror_states(mesh: SurfaceMesh, state: BoneState, camera, *, max_angle_deg: float = 40.0,
-                  min_angle_deg: float = 1.0) -> list[tuple[str, BoneState]]:
+                  min_angle_deg: float = 1.0, centre_model=None) -> list[tuple[str, BoneState]]:
     """Out-of-plane "mirror" poses of a nearly symmetric model seen by ``camera``.
 
     With ``d`` the line of sight to the centroid in the model frame and ``n`` a principal
     axis (a symmetry-plane normal of a near-symmetric model is one), viewing along
     ``d' = 2 (d.n) n - d`` shows the same silhouette up to an in-plane rotation: the
     out-of-plane tilt about ``n`` is flipped. Each flip of less than ``max_angle_deg`` gives a
-    start; the centroid stays put and the in-plane part is left to the optimiser.
+    start; the centroid (or ``centre_model``) stays put and the in-plane part is left to the
+    optimiser. ``centre_model`` here and in the other start generators: the model point turned
+    about (default the vertex centroid).
     """
-    c = model_centre(mesh)
+    c = model_centre(mesh) if centre_model is None else np.asarray(centre_model, float)
     c_world = state.pose.apply(c[None])[0]
     a = c_world - camera.source_position_mm
     a /= np.linalg.norm(a)
@@ -371,10 +396,11 @@ def mirror_states(mesh: SurfaceMesh, state: BoneState, camera, *, max_angle_deg:
     return out
 
 
-def tilted_states(mesh: SurfaceMesh, state: BoneState, camera, *, tilt_deg: float = 5.0) -> list[tuple[str, BoneState]]:
+def tilted_states(mesh: SurfaceMesh, state: BoneState, camera, *, tilt_deg: float = 5.0,
+                  centre_model=None) -> list[tuple[str, BoneState]]:
     """Four out-of-plane tilts of ``state``: +/- ``tilt_deg`` about the two axes across the line
     of sight through the centroid (the DOFs single-plane registration resolves worst)."""
-    c = model_centre(mesh)
+    c = model_centre(mesh) if centre_model is None else np.asarray(centre_model, float)
     a = state.pose.apply(c[None])[0] - camera.source_position_mm
     a /= np.linalg.norm(a)
     u1 = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
@@ -390,10 +416,10 @@ def tilted_states(mesh: SurfaceMesh, state: BoneState, camera, *, tilt_deg: floa
 
 
 def perturbed_states(mesh: SurfaceMesh, state: BoneState, n: int, *, deg: float, mm: float,
-                     rng: np.random.Generator) -> list[tuple[str, BoneState]]:
+                     rng: np.random.Generator, centre_model=None) -> list[tuple[str, BoneState]]:
     """``n`` random perturbations: rotations uniform in +/- ``deg`` about each camera axis through
     the centroid, centroid shifts uniform in +/- ``mm`` in x and y (and 5x that in z)."""
-    c = model_centre(mesh)
+    c = model_centre(mesh) if centre_model is None else np.asarray(centre_model, float)
     out = []
     for i in range(n):
         rv = np.radians(rng.uniform(-deg, deg, 3))
@@ -404,10 +430,11 @@ def perturbed_states(mesh: SurfaceMesh, state: BoneState, n: int, *, deg: float,
     return out
 
 
-def grid64_states(mesh: SurfaceMesh, state: BoneState, *, step_deg: float = 10.0) -> list[tuple[str, BoneState]]:
+def grid64_states(mesh: SurfaceMesh, state: BoneState, *, step_deg: float = 10.0,
+                  centre_model=None) -> list[tuple[str, BoneState]]:
     """Zhang's 64 starting rotations: offsets of (-1.5, -0.5, 0.5, 1.5) x ``step_deg`` about each
     camera axis through the centroid (rotation vectors), translation kept."""
-    c = model_centre(mesh)
+    c = model_centre(mesh) if centre_model is None else np.asarray(centre_model, float)
     offsets = (np.arange(4) - 1.5) * step_deg
     out = []
     for ax in offsets:
@@ -789,6 +816,8 @@ def _run_schedule(costs: dict, states, truncations, run: _Run, options, method: 
         lin, _ = _lm_stage(costs[tau], states, run, options, f"{method} {label} in-plane trunc {tau:g}px",
                            final=False, basis=basis)
         states = lin.states
+        if options.single_depth_search and options.depth_search_mm > 0:
+            states = _depth_search(costs[tau], states, inplane_camera, run, options)
     for i, tau in enumerate(truncations):
         final = i == len(truncations) - 1
         lin, converged = stage_fn(costs[float(tau)], states, run, options, f"{method} {label} trunc {tau:g}px",
@@ -870,16 +899,20 @@ def register_frame(
     collision = None
     if len(mesh_list) == 2 and options.weights.collision > 0:
         collision = CollisionPenalty(mesh_list[0], mesh_list[1], tolerance_mm=options.collision_tolerance_mm)
-    polarity = _polarities(mesh_list, states0, views, options)
+    centres = [visible_centre(m, s, [v.camera for v in views])
+               if options.rotation_centre == "visible" and s.scale == 1.0 else model_centre(m)
+               for m, s in zip(mesh_list, states0)]
+    polarity = _polarities(mesh_list, states0, views, options, centres)
+    offsets = _edge_offsets(options.edge_offset_px, names)
     final_tau = truncations[-1]
 
     def frame_cost(level: int, tau: float) -> FrameCost:
         f = float(1 << level)
         return FrameCost(mesh_list, [evidence_level(v, level) for v in views], tau / f, weights=options.weights,
                          spacing_px=options.spacing_px, fit_scale=options.fit_scale, collision=collision,
-                         contour=options.contour, edge_offset_px=options.edge_offset_px / f,
+                         contour=options.contour, edge_offset_px=[o / f for o in offsets],
                          edge_model=options.edge_model, polarity=polarity,
-                         occlusion=options.occlusion, outside_view=options.outside_view)
+                         occlusion=options.occlusion, outside_view=options.outside_view, centres=centres)
 
     all_taus = sorted({float(t) for t in (*truncations, *options.refine_truncations_px)}, reverse=True)
     bases: dict = {}
@@ -896,7 +929,6 @@ def register_frame(
     refine = tuple(options.refine_truncations_px)
     if float(refine[-1]) != final_tau:
         refine = (*refine, final_tau)
-    centres = [model_centre(m) for m in mesh_list]
     run = _Run(names, callback, cancel, centres)
     run.anchor = [s.pose.apply(c[None])[0] for s, c in zip(states0, centres)]
     run.max_travel_mm = float(options.max_travel_mm)
@@ -923,7 +955,8 @@ def register_frame(
         coarse = truncations[0]
         trial = []
         for b in range(len(mesh_list)):
-            for label, s in grid64_states(mesh_list[b], states0[b], step_deg=options.grid_step_deg):
+            for label, s in grid64_states(mesh_list[b], states0[b], step_deg=options.grid_step_deg,
+                                          centre_model=centres[b]):
                 st = list(states0)
                 st[b] = s
                 lin, _ = _run_schedule(costs, st, (coarse,), run, options, method, label)
@@ -941,7 +974,7 @@ def register_frame(
         if starts == "mirror":
             for b in range(len(mesh_list)):
                 for label, s in mirror_states(mesh_list[b], states0[b], views[0].camera,
-                                              max_angle_deg=options.mirror_max_deg):
+                                              max_angle_deg=options.mirror_max_deg, centre_model=centres[b]):
                     st = list(states0)
                     st[b] = s
                     attempt_full(f"{names[b]} start {label}", st)
@@ -951,14 +984,14 @@ def register_frame(
         if starts == "auto" and options.tilt_deg > 0:
             for b in range(len(mesh_list)):
                 for label, s in tilted_states(mesh_list[b], best_lin.states[b], views[0].camera,
-                                              tilt_deg=options.tilt_deg):
+                                              tilt_deg=options.tilt_deg, centre_model=centres[b]):
                     st = list(best_lin.states)
                     st[b] = s
                     extra.append((f"{names[b]} {label}", st))
         if want_mirror:
             for b in range(len(mesh_list)):
                 for label, s in mirror_states(mesh_list[b], best_lin.states[b], views[0].camera,
-                                              max_angle_deg=options.mirror_max_deg):
+                                              max_angle_deg=options.mirror_max_deg, centre_model=centres[b]):
                     st = list(best_lin.states)
                     st[b] = s
                     extra.append((f"{names[b]} {label}", st))
@@ -966,7 +999,7 @@ def register_frame(
             rng = np.random.default_rng(options.seed)
             for b in range(len(mesh_list)):
                 for label, s in perturbed_states(mesh_list[b], states0[b], int(starts), deg=options.perturb_deg,
-                                                 mm=options.perturb_mm, rng=rng):
+                                                 mm=options.perturb_mm, rng=rng, centre_model=centres[b]):
                     st = list(states0)
                     st[b] = s
                     extra.append((f"{names[b]} {label}", st))
@@ -1006,7 +1039,17 @@ def pyramid_level(truncation_px: float, final_truncation_px: float, levels: int,
     return max(0, min(int(levels), level))
 
 
-def _polarities(meshes, states, views, options) -> list[int]:
+def _edge_offsets(value, names) -> list[float]:
+    """``RegistrationOptions.edge_offset_px`` per model: one number for all, or a mapping by name."""
+    if isinstance(value, Mapping):
+        missing = [n for n in names if n not in value]
+        if missing:
+            raise ValueError(f"edge_offset_px gives no offset for {', '.join(missing)} (has {', '.join(map(str, value))})")
+        return [float(value[n]) for n in names]
+    return [float(value)] * len(names)
+
+
+def _polarities(meshes, states, views, options, centres) -> list[int]:
     if options.polarity != "auto":
         if options.polarity not in (-1, 0, 1):
             raise ValueError(f"polarity must be 'auto', -1, 0 or +1, got {options.polarity!r}")
@@ -1017,9 +1060,9 @@ def _polarities(meshes, states, views, options) -> list[int]:
             out.append(0)
             continue
         uv_all, outward_all = [], []
-        for mesh, state in zip(meshes, states):
+        for mesh, state, centre in zip(meshes, states, centres):
             smp = contour_sample(mesh, state, v.camera, options.spacing_px, contour="outer")
-            uv, _ = project_with_jacobian(smp.points_model, state, model_centre(mesh), v.camera)
+            uv, _ = project_with_jacobian(smp.points_model, state, centre, v.camera)
             uv_all.append(uv)
             outward_all.append(smp.outward_px)
         out.append(edge_polarity(np.concatenate(uv_all), np.concatenate(outward_all), v))
@@ -1061,7 +1104,7 @@ def _finish(lin: Linearisation, cost: FrameCost, names, meshes, views, options, 
             inliers[key] = 0.0
             continue
         uv, _ = project_with_jacobian(sample.points_model, lin.states[b], cost.centres[b], views[v].camera)
-        uv = uv - cost.edge_offset_px * sample.outward_px
+        uv = uv - cost.edge_offsets_px[b] * sample.outward_px
         d = np.nan_to_num(sample_map(views[v].distance_map(tau), uv, outside=tau), nan=tau)
         hidden = cost._hidden(b, v, uv, views[v])
         if hidden is not None:

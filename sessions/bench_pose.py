@@ -9,7 +9,10 @@ training subjects, never the mean):
    ``images``-frame bend of subject ``subjects[k % len(subjects)]`` (so the set covers the
    whole flexion range and every subject);
 2. attenuated random poses (:func:`recon.motion.random_poses`, Fregly's ranges: +/- 50 mm,
-   +/- 15 deg out of plane, +/- 45 deg in plane, each bone independently);
+   +/- 15 deg out of plane, +/- 45 deg in plane; the knee at 30 deg flexion moved as one rigid
+   body, as Fregly's "three bone models randomly transformed as a single rigid body";
+   ``--independent-bones`` moves each bone on its own instead, which puts the bones through
+   each other by up to 18 mm in some frames, a pose no knee takes);
 3. the same poses as set 2, flat-shaded (two grey levels, sharp edges).
 
 Attenuated frames are :func:`recon.synth.synthesize_knee`'s full image chain (cortical shell,
@@ -17,8 +20,11 @@ cancellous core, soft tissue, blur, quantum noise, display sigmoid, edge enhance
 Single-plane: camera 1 only; biplane: both cameras of the 75 deg rig, the knee yawed by half
 the angle (as ``fluorokin synth --views 2``).
 
-Each bone (femur; tibia with the fibula attached, Fregly's "tibia/fibula") is registered
-alone by :func:`recon.register.register_frame` with the default
+Femur and tibia (with the fibula attached, Fregly's "tibia/fibula") are registered together
+by :func:`recon.register.register_frame` (``--register knee``, the default: the collision
+term and mutual occlusion, so that neither bone's outline is pulled onto the other's edges;
+this is how a knee frame is registered in the product), or each alone (``--register bones``,
+Fregly's protocol, the other bone then being clutter), with the default
 :class:`~recon.register.RegistrationOptions` of every optimiser in ``methods`` (default
 :data:`recon.register.METHODS`), except ``edge_offset_px``, set per modality from the
 edge-bias calibration below (per modality and bone). Starts: the truth perturbed (seeded, the same start for every
@@ -177,9 +183,11 @@ def _load_subjects(subjects, populations) -> list[_Subject]:
     return out
 
 
-def _frames(kind: str, subjects: list[_Subject], cams, n: int, seed: int) -> list[tuple[int, dict]]:
-    """``n`` (subject position, poses) pairs of a motion ``kind`` ("dkb" or "random")."""
-    from recon.motion import deep_knee_bend, random_poses
+def _frames(kind: str, subjects: list[_Subject], cams, n: int, seed: int,
+            independent_bones: bool = False) -> list[tuple[int, dict]]:
+    """``n`` (subject position, poses) pairs of a motion ``kind`` ("dkb" or "random"; random:
+    the knee as one rigid body, Fregly's protocol, or each bone on its own)."""
+    from recon.motion import RandomPoses, deep_knee_bend, random_poses
     from recon.synth import FluoroscopeSettings
 
     rig = FluoroscopeSettings()
@@ -193,6 +201,7 @@ def _frames(kind: str, subjects: list[_Subject], cams, n: int, seed: int) -> lis
                                           view_yaw_deg=yaw))
         else:
             motions.append(random_poses(sub.knee, per, seed=seed + si, cameras=cams,
+                                        params=RandomPoses(independent=independent_bones),
                                         knee_position_mm=rig.knee_position_mm, view_yaw_deg=yaw))
     out = []
     for k in range(n):
@@ -206,11 +215,13 @@ def _frames(kind: str, subjects: list[_Subject], cams, n: int, seed: int) -> lis
 # Evaluation
 # ---------------------------------------------------------------------------------------------
 def _origin_point(result, mesh, bone) -> np.ndarray:
-    """The model point that carries the anatomical origin under ``result``'s (possibly scaled) pose."""
+    """The model point that carries the anatomical origin under ``result``'s (possibly scaled) pose:
+    the scale acts about the registration's centre ``c`` (``X = R (c + s (X_model - c)) + t``)."""
     from recon.costs import model_centre
 
     s = 1.0 if result.scales is None else float(result.scales[bone])
-    return (1.0 - s) * model_centre(mesh)
+    c = np.asarray(result.centres_mm.get(bone, model_centre(mesh)), float)
+    return (1.0 - s) * c
 
 
 def _record(result, mesh, bone, truth, seconds, origin_model=None) -> dict:
@@ -317,15 +328,31 @@ def _register(mesh, bone, evs, start, options):
     return res, time.perf_counter() - t0
 
 
+def _register_knee(models: dict, evs, starts: dict, options, joint: bool) -> dict:
+    """``{bone: (result, seconds)}``: both bones in one registration (``joint``: collision and
+    mutual occlusion, per-bone edge offsets) or each bone alone (Fregly's protocol; the other
+    bone is clutter). ``options.edge_offset_px`` may map bone -> px."""
+    from recon.register import register_frame
+
+    if joint:
+        t0 = time.perf_counter()
+        res = register_frame({b: models[b] for b in BONES}, evs, {b: starts[b] for b in BONES}, options=options)
+        secs = time.perf_counter() - t0
+        return {b: (res, secs) for b in BONES}
+    off = options.edge_offset_px
+    return {b: _register(models[b], b, evs, starts[b],
+                         replace(options, edge_offset_px=off[b] if isinstance(off, dict) else off)) for b in BONES}
+
+
 def _accuracy(subjects, set_no: str, cams, images: int, methods, slow_images: int, offsets: dict, seed: int,
-              say, keep_frames: bool) -> tuple[dict, list]:
+              say, keep_frames: bool, joint: bool = True, independent_bones: bool = False) -> tuple[dict, list]:
     """Register every bone of every image of one set with each optimiser: ``({method: {bone: records}}, frames)``."""
     from recon.accuracy import perturbed_pose
     from recon.costs import frame_evidence
     from recon.register import RegistrationOptions
 
     kind, flat, _ = SETS[set_no]
-    frames = _frames(kind, subjects, cams, images, seed)
+    frames = _frames(kind, subjects, cams, images, seed, independent_bones)
     offset = offsets["flat" if flat else "attenuated"]["edge_offset_px"]
     out = {m: {b: [] for b in BONES} for m in methods}
     kept = []
@@ -343,9 +370,8 @@ def _accuracy(subjects, set_no: str, cams, images: int, methods, slow_images: in
         for m in methods:
             if m not in FAST_METHODS and k >= slow_images:
                 continue
-            for b in BONES:
-                opts = RegistrationOptions(method=m, edge_offset_px=offset[b])
-                res, secs = _register(sub.models[b], b, evs, starts[b], opts)
+            opts = RegistrationOptions(method=m, edge_offset_px=dict(offset))
+            for b, (res, secs) in _register_knee(sub.models, evs, starts, opts, joint).items():
                 out[m][b].append({**_record(res, sub.models[b], b, poses[b], secs), "image": k,
                                   "subject": sub.index})
         if (k + 1) % 5 == 0:
@@ -355,7 +381,7 @@ def _accuracy(subjects, set_no: str, cams, images: int, methods, slow_images: in
     return out, kept
 
 
-def _edge_bias(subjects, frames, set_no, views, corrected_records, offsets, say) -> dict:
+def _edge_bias(subjects, frames, set_no, views, corrected_records, offsets, say, joint: bool = True) -> dict:
     """Before/after the edge-bias correction on one set (default optimiser, same images and starts)."""
     from recon.costs import model_centre
     from recon.mesh import SurfaceMesh
@@ -377,8 +403,7 @@ def _edge_bias(subjects, frames, set_no, views, corrected_records, offsets, say)
         recs = {b: [] for b in BONES}
         for k, (si, poses, evs, starts) in enumerate(frames):
             sub = subjects[si]
-            for b in BONES:
-                res, secs = _register(sub.models[b], b, evs, starts[b], opts)
+            for b, (res, secs) in _register_knee(sub.models, evs, starts, opts, joint).items():
                 recs[b].append(_record(res, sub.models[b], b, poses[b], secs))
         variants[label] = recs
     variants[f"edge offset femur {off['femur']:g} px, tibia {off['tibia']:g} px (calibrated)"] = corrected_records
@@ -386,8 +411,8 @@ def _edge_bias(subjects, frames, set_no, views, corrected_records, offsets, say)
     recs = {b: [] for b in BONES}
     for k, (si, poses, evs, starts) in enumerate(frames):
         sub = subjects[si]
-        for b in BONES:
-            res, secs = _register(sub.models[b], b, evs, starts[b], replace(base, edge_offset_px=off[b], fit_scale=True))
+        opts = replace(base, edge_offset_px=dict(off), fit_scale=True)
+        for b, (res, secs) in _register_knee(sub.models, evs, starts, opts, joint).items():
             recs[b].append(_record(res, sub.models[b], b, poses[b], secs))
     variants["calibrated edge offset + scale factor fitted per frame"] = recs
     # Zhang's constant scale factor: the model scaled about its centroid by the mean fitted factor
@@ -400,12 +425,14 @@ def _edge_bias(subjects, frames, set_no, views, corrected_records, offsets, say)
     opts = replace(base, edge_offset_px=0.0)
     for k, (si, poses, evs, starts) in enumerate(frames):
         sub = subjects[si]
+        scaled, origins = {}, {}
         for b in BONES:
             mesh = sub.models[b]
             c = model_centre(mesh)
-            scaled = SurfaceMesh(c + lam[b] * (mesh.vertices - c), mesh.faces, name=b)
-            res, secs = _register(scaled, b, evs, starts[b], opts)
-            recs[b].append(_record(res, scaled, b, poses[b], secs, origin_model=(1.0 - lam[b]) * c))
+            scaled[b] = SurfaceMesh(c + lam[b] * (mesh.vertices - c), mesh.faces, name=b)
+            origins[b] = (1.0 - lam[b]) * c
+        for b, (res, secs) in _register_knee(scaled, evs, starts, opts, joint).items():
+            recs[b].append(_record(res, scaled[b], b, poses[b], secs, origin_model=origins[b]))
     variants[f"constant scale factor (Zhang; femur {lam['femur']:.4f}, tibia {lam['tibia']:.4f}; offset 0)"] = recs
     say(f"edge bias before/after, set {set_no} ({views} view{'s' if views > 1 else ''}): "
         f"{time.perf_counter() - t0:.0f} s")
@@ -597,7 +624,7 @@ def _parse_list(value, allowed, what):
 
 def bench_pose(images: int = 30, *, sets=None, methods=None, views=None, runs: int = 20, track_frames: int = 120,
                slow_images: int = 3, calibration_images: int = 10, subjects=DEFAULT_SUBJECTS, seed: int = 0,
-               edge_bias: bool = True,
+               edge_bias: bool = True, register: str = "knee", independent_bones: bool = False,
                speed: bool = True, populations: dict | None = None, echo=None) -> dict:
     """Run the benchmark (see the module notes); returns a JSON-ready report.
 
@@ -605,7 +632,9 @@ def bench_pose(images: int = 30, *, sets=None, methods=None, views=None, runs: i
     :data:`recon.register.METHODS`; ``views``: subset of 1, 2; ``runs``: frames re-registered
     from their neighbour per bone; ``track_frames``: length of the tracked deep knee bend (0:
     no speed section); ``slow_images``: images per set for optimisers other than lm/auto;
-    ``calibration_images``: images per modality for the edge-offset calibration; ``echo``: a
+    ``calibration_images``: images per modality for the edge-offset calibration; ``register``:
+    "knee" (femur and tibia in one registration, the default) or "bones" (each alone);
+    ``independent_bones``: random poses per bone instead of the rigid knee; ``echo``: a
     progress printer or None.
     """
     from recon.register import METHODS
@@ -621,6 +650,9 @@ def bench_pose(images: int = 30, *, sets=None, methods=None, views=None, runs: i
         raise ValueError(f"--calibration-images must be at least 1, got {calibration_images}")
     if runs < 1:
         raise ValueError(f"--runs must be at least 1, got {runs}")
+    if register not in ("knee", "bones"):
+        raise ValueError(f"--register must be knee or bones, got {register!r}")
+    joint = register == "knee"
     if track_frames < 0 or track_frames == 1:
         raise ValueError(f"--track-frames must be 0 (no speed section) or at least 2, got {track_frames}")
     sets = _parse_list(sets, tuple(SETS), "--sets")
@@ -637,7 +669,7 @@ def bench_pose(images: int = 30, *, sets=None, methods=None, views=None, runs: i
         for s in sets:
             want = edge_bias and not SETS[s][1] and (v == 1 or s == "2")
             recs, frames = _accuracy(subject_list, s, cams_by_views[v], images, methods, slow_images, offsets, seed,
-                                     say, keep_frames=want)
+                                     say, keep_frames=want, joint=joint, independent_bones=independent_bones)
             raw[f"{s}/{v}"] = recs
             if want:
                 kept[f"{s}/{v}"] = frames
@@ -652,9 +684,9 @@ def bench_pose(images: int = 30, *, sets=None, methods=None, views=None, runs: i
         corrected = raw[key].get(default)
         if corrected is None:  # the default optimiser was not benchmarked: register with it here
             recs, _ = _accuracy(subject_list, s, cams_by_views[int(v)], images, (default,), images, offsets, seed,
-                                say, keep_frames=False)
+                                say, keep_frames=False, joint=joint, independent_bones=independent_bones)
             corrected = recs[default]
-        bias_sections.append(_edge_bias(subject_list, frames, s, int(v), corrected, offsets, say))
+        bias_sections.append(_edge_bias(subject_list, frames, s, int(v), corrected, offsets, say, joint=joint))
 
     speed_report = _speed(subject_list[0], fluoroscope_cameras(1), track_frames, runs, offsets, seed, say) \
         if (speed and track_frames >= 2) else None
@@ -686,6 +718,9 @@ def bench_pose(images: int = 30, *, sets=None, methods=None, views=None, runs: i
                         "the image plane towards the X-ray source (negative z = pushed into the image plane); "
                         "translations of the bone's anatomical origin; rotations = components of the residual "
                         "rotation vector R_est R_true^T about axes through the bone parallel to x, y, z"),
+        "registration": {"knee": "femur and tibia registered together (collision, mutual occlusion)",
+                         "bones": "each bone registered alone"}[register],
+        "random_poses": "each bone independently" if independent_bones else "the knee as one rigid body (Fregly)",
         "start_perturbation": {"x_mm": 3.0, "y_mm": 3.0, "z_mm": 20.0, "rotation_deg": 4.0,
                                "distribution": "uniform, seeded; the same start for every optimiser"},
         "edge_offset_calibration": offsets,
