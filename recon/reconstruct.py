@@ -98,8 +98,8 @@ from .progress import Cancelled, CancelToken, Progress, ProgressCallback
 from .shape_data import apply_transform, similarity_transform
 
 __all__ = [
-    "ShapeModel", "template_model", "shape_from_scale", "coupled_population", "pca_shape_model", "kpca_shape_model", "model_frame_transform", "ReconstructionOptions",
-    "ReconstructionResult", "reconstruct_sequence", "STRATEGIES", "SHAPE_OPTIMISERS",
+    "ShapeModel", "template_model", "shape_from_scale", "source_scale", "scaled_start", "coupled_population", "pca_shape_model", "kpca_shape_model", "model_frame_transform", "ReconstructionOptions",
+    "ReconstructionResult", "reconstruct_sequence", "subsample_frames", "STRATEGIES", "SHAPE_OPTIMISERS",
 ]
 
 STRATEGIES = ("joint", "alternate")
@@ -186,20 +186,57 @@ def template_model(template: SurfaceMesh, *, n_output: int | None = None, output
     return ShapeModel(template.name, "template", template, np.zeros(0), vertices, jacobian, n_output, output_faces)
 
 
-def shape_from_scale(model: ShapeModel, scale: float, centre=None) -> tuple[np.ndarray, np.ndarray]:
-    """``(z, offset_mm)`` with ``model.vertices(z) + offset ~ c + scale (mean - c)`` (least squares).
+def shape_from_scale(model: ShapeModel, scale: float, centre=None, z_base=None) -> tuple[np.ndarray, np.ndarray]:
+    """``(z, offset_mm)`` with ``model.vertices(z) + offset ~ c + scale (base - c)`` (least squares,
+    one Gauss-Newton step from ``z_base``; exact for PCA).
 
-    Turns an isotropic scale fitted to the mean shape (e.g. by tracking with Zhang's scale factor
-    about the vertex centroid ``c``) into starting shape coefficients; a pose ``(R, t)`` of the
-    scaled mean becomes the rigid pose ``(R, R offset + t)`` of the new shape.
+    Turns an isotropic scale fitted to the base shape (``z_base``, default the mean; e.g. by
+    tracking with Zhang's scale factor about the vertex centroid ``c``) into starting shape
+    coefficients; a pose ``(R, t)`` of the scaled base becomes the rigid pose ``(R, R offset + t)``
+    of the new shape.
     """
-    mean = model.vertices(np.zeros(model.n_params))
+    zb = np.zeros(model.n_params) if z_base is None else np.asarray(z_base, float)
+    mean = model.vertices(zb)
     c = mean.mean(axis=0) if centre is None else np.asarray(centre, float)
     target = c + float(scale) * (mean - c)
-    j = model.jacobian(np.zeros(model.n_params)).reshape(-1, model.n_params)
+    j = model.jacobian(zb).reshape(-1, model.n_params)
     a = np.hstack([j, np.tile(np.eye(3), (len(mean), 1))])
     x = np.linalg.lstsq(a, (target - mean).reshape(-1), rcond=None)[0]
-    return x[: model.n_params], x[model.n_params:]
+    return zb + x[: model.n_params], x[model.n_params:]
+
+
+def source_scale(analyst_poses, registered_poses, point_model=(0.0, 0.0, 0.0)) -> float:
+    """The size of a bone relative to the model's, from poses of the same frames (single plane).
+
+    In one view a bone scaled by ``s`` about the X-ray source (camera 1's origin) projects
+    exactly as before, so the images alone cannot tell its size. Given the analyst's poses of
+    some frames (``analyst_poses``; the depth the analyst knows) and the model registered to
+    those frames (``registered_poses``, same order), ``s`` is the median ratio of the distances
+    from the source of the model point ``point_model`` (mm, model frame; default the model
+    origin, the anatomical origin near the joint)."""
+    p = np.asarray(point_model, float)
+    ratios = [np.linalg.norm(a.apply(p[None])[0]) / np.linalg.norm(r.apply(p[None])[0])
+              for a, r in zip(analyst_poses, registered_poses)]
+    if not ratios:
+        raise ValueError("source_scale needs at least one pair of poses")
+    return float(np.median(ratios))
+
+
+def scaled_start(model: "ShapeModel", poses: Mapping, scale: float, z_base=None) -> tuple[np.ndarray, dict]:
+    """``(z0, poses)``: shape coefficients of the shape ``z_base`` (default the mean) scaled by
+    ``scale`` (:func:`shape_from_scale` about the vertex centroid) and ``poses`` (``{frame: Pose}``
+    of the unscaled shape, camera 1) moved so that the scaled bone sits where the whole scene
+    scaled about the source puts it (the same projection in one view)."""
+    zb = np.zeros(model.n_params) if z_base is None else np.asarray(z_base, float)
+    mean = model.vertices(zb)
+    c = mean.mean(axis=0)
+    z0, offset = shape_from_scale(model, scale, centre=c, z_base=zb)
+    s = float(scale)
+    out = {}
+    for f, pose in poses.items():
+        r, t = pose.rotation, pose.translation_mm
+        out[f] = Pose.from_rt(r, r @ offset - (1.0 - s) * (r @ c) + s * t)
+    return z0, out
 
 
 def coupled_population(main, *attached):
@@ -294,6 +331,9 @@ class ReconstructionOptions:
     max_step_sd : largest change of any ``z`` per LM step.
     contour, edge_offset_px, polarity, spacing_px, collision_weight, collision_tolerance_mm :
         the frame cost (see :class:`recon.costs.FrameCost`).
+    max_shape_frames : most frames in the shape (joint / stage-2) stage, evenly spaced over the
+        accepted ones (0: all); the other frames are posed afterwards with the final shape by
+        :func:`recon.track.track_from_seeds` from the shape frames (anchors, spline predictor).
     """
 
     strategy: str = "joint"
@@ -316,6 +356,7 @@ class ReconstructionOptions:
     outlier_factor: float = 3.0
     outlier_min_cost: float = 0.08
     pattern_min_step_sd: float = 0.02
+    max_shape_frames: int = 30
 
     def __post_init__(self):
         if self.strategy not in STRATEGIES:
@@ -328,13 +369,24 @@ class ReconstructionOptions:
             raise ValueError("prior_weight must be >= 0")
         if not self.truncations_px or any(not float(t) > 0 for t in self.truncations_px):
             raise ValueError("truncations must be positive pixel distances")
+        if int(self.max_shape_frames) < 0 or int(self.max_shape_frames) == 1:
+            raise ValueError(f"max_shape_frames must be 0 (all) or at least 2, got {self.max_shape_frames}")
+
+    def _cost_settings(self) -> dict:
+        return dict(contour=self.contour, edge_offset_px=self.edge_offset_px, polarity=self.polarity,
+                    spacing_px=self.spacing_px, collision_tolerance_mm=self.collision_tolerance_mm,
+                    weights=CostWeights(collision=self.collision_weight))
+
+    def tracking_options(self):
+        """:func:`recon.track.tracking_options` (one start, 5 px) with this reconstruction's frame cost."""
+        from .track import tracking_options
+
+        return tracking_options(**self._cost_settings())
 
     def stage1_options(self, first: bool, n_views: int):
         from .register import RegistrationOptions
 
-        common = dict(contour=self.contour, edge_offset_px=self.edge_offset_px, polarity=self.polarity,
-                      spacing_px=self.spacing_px, collision_tolerance_mm=self.collision_tolerance_mm,
-                      weights=CostWeights(collision=self.collision_weight))
+        common = self._cost_settings()
         if first:  # one start per frame (a tracked or accepted pose is near); outlier frames get more
             return self.registration or RegistrationOptions(method="lm", starts="single", **common)
         return self.refine_registration or RegistrationOptions(
@@ -372,6 +424,7 @@ class ReconstructionResult:
     flags: dict = field(default_factory=dict)
     left_out: list = field(default_factory=list)
     full_meshes: dict = field(default_factory=dict)
+    shape_frames: list = field(default_factory=list)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -390,6 +443,7 @@ class _SequenceCost:
         self.n_shape = int(self.offsets[-1])
         self.weights = CostWeights(collision=options.collision_weight)
         self._mesh_cache: tuple | None = None
+        self.prior_mean = np.zeros(self.n_shape)  # the prior's centre (standardised coefficients)
 
     def split(self, z):
         return [np.asarray(z[self.offsets[i]:self.offsets[i + 1]], float) for i in range(len(self.models))]
@@ -432,7 +486,8 @@ class _SequenceCost:
             if jacobian:
                 jz = self._shape_jacobian(lin, cost, jv, trees, meshes, collision)
                 blocks.append((lin.residuals * s, jz * s, lin.jacobian * s if pose_jacobian else None))
-        prior = self.o.prior_weight * float(z @ z)
+        dz = z - self.prior_mean
+        prior = self.o.prior_weight * float(dz @ dz)
         terms["prior"] = prior
         return total + prior, terms, blocks
 
@@ -520,7 +575,7 @@ class _Driver:
                                    stage))
 
     # -- stage 1 ----------------------------------------------------------------------------
-    def stage1(self, z, poses, first: bool, starts=None):
+    def stage1(self, z, poses, first: bool, starts=None, frames=None):
         from .register import register_frame
 
         t = time.perf_counter()
@@ -528,13 +583,14 @@ class _Driver:
         named = dict(zip(self.names, meshes))
         new = {f: dict(p) for f, p in poses.items()}
         flags = {}
-        for i, f in enumerate(self.frames):
+        frames = list(self.frames if frames is None else frames)
+        for i, f in enumerate(frames):
             self.check(z, new)
             views = self.seq.views[f]
             opts = self.o.stage1_options(first, len(views))
             if starts is not None and not first and self.o.refine_registration is None:
                 opts = replace(opts, starts=starts)
-            label = f"stage 1 frame {f} ({i + 1}/{len(self.frames)})"
+            label = f"stage 1 frame {f} ({i + 1}/{len(frames)})"
 
             def relay(p: Progress, _label=label):
                 self.iterations += 1
@@ -555,19 +611,21 @@ class _Driver:
         return new, flags
 
     # -- outlier frames ---------------------------------------------------------------------
-    def screen(self, z, poses):
+    def screen(self, z, poses, frames=None):
         """Frames whose cost is above ``outlier_factor`` times the lower quartile (and above
         ``outlier_min_cost``) are re-registered from their nearest good neighbours' poses (a frame
         caught in another minimum), nearest first, so a rescued frame seeds the next; the frames
-        that stay bad are left out of the cost (``ReconstructionResult.left_out``)."""
+        that stay bad are left out of the cost (``ReconstructionResult.left_out``). ``frames``:
+        the frames screened (default all); the cost then averages over the good ones of them."""
         from .register import register_frame
 
+        frames = list(self.frames if frames is None else frames)
         tau = float(self.o.truncations_px[-1])
-        costs = _frame_costs(self.seq, z, poses, tau)
+        costs = _frame_costs(self.seq, z, poses, tau, frames)
         ref = float(np.percentile(list(costs.values()), 25))
         limit = max(self.o.outlier_factor * ref, self.o.outlier_min_cost)
-        good = [f for f in self.frames if costs[f] <= limit]
-        bad = [f for f in self.frames if costs[f] > limit]
+        good = [f for f in frames if costs[f] <= limit]
+        bad = [f for f in frames if costs[f] > limit]
         meshes, _ = self.seq.meshes(z)
         named = dict(zip(self.names, meshes))
         poses = {f: dict(p) for f, p in poses.items()}
@@ -576,14 +634,19 @@ class _Driver:
             bad.remove(f)
             self.check(z, poses)
             seeds = sorted(good, key=lambda g: abs(g - f))[:2]
-            opts = self.o.stage1_options(True, len(self.seq.views[f]))
+            full = self.o.stage1_options(True, len(self.seq.views[f]))
             if self.o.registration is None and len(self.seq.views[f]) == 1:
-                opts = replace(opts, starts="auto")  # tilts and out-of-plane mirrors
-            for g in seeds:
+                full = replace(full, starts="auto")  # tilts and out-of-plane mirrors
+            # the neighbours' poses with the quick tracking schedule first; the full schedule (single
+            # plane: tilts and mirrors) from the nearest one only if the frame is still bad
+            attempts = [(g, self.o.tracking_options()) for g in seeds] + [(seeds[0], full)]
+            for k, (g, opts) in enumerate(attempts):
+                if k == len(attempts) - 1 and costs[f] <= limit:
+                    break
                 t = time.perf_counter()
                 res = register_frame(named, self.seq.views[f], {n: poses[g][n] for n in self.names}, options=opts,
                                      cancel=self.cancel)
-                self.timings["stage1"] += time.perf_counter() - t
+                self.timings["screen"] = self.timings.get("screen", 0.0) + time.perf_counter() - t
                 c = self.seq.frame_cost(z, f, tau).linearise([_state(res.poses[n]) for n in self.names],
                                                              jacobian=False).cost
                 if c < costs[f]:
@@ -591,9 +654,48 @@ class _Driver:
                     poses[f] = {n: res.poses[n] for n in self.names}
             if costs[f] <= limit:
                 good.append(f)
-        self.seq.active = [f for f in self.frames if costs[f] <= limit] or list(self.frames)
-        self.left_out = [f for f in self.frames if f not in self.seq.active]
+        self.seq.active = [f for f in frames if costs[f] <= limit] or list(frames)
+        self.left_out = sorted(set(self.left_out) | {f for f in frames if f not in self.seq.active})
         return poses
+
+    # -- the frames not in the shape stage ----------------------------------------------------
+    def pose_rest(self, z, poses, frames):
+        """Pose ``frames`` with the shape ``z``: tracked (:func:`recon.track.track_from_seeds`, the
+        reconstruction's tracking options, full-schedule fallback) from the shape-stage frames as
+        anchors, each started from the spline through them."""
+        from .track import fallback_options, track_from_seeds
+
+        frames = sorted(frames)
+        anchors = {f: dict(poses[f]) for f in self.seq.active}
+        if not frames or not anchors:
+            return poses
+        t = time.perf_counter()
+        meshes, _ = self.seq.meshes(z)
+        named = dict(zip(self.names, meshes))
+        opts = self.o.tracking_options()
+        base = self.iterations
+
+        def relay(p: Progress):
+            self.iterations = base + p.iteration
+            if self.callback is not None:
+                self.callback(replace(p, iteration=self.iterations, stage=f"final poses {p.stage}",
+                                      shape_params={n: zi.copy() for n, zi in zip(self.names, self.seq.split(z))}))
+
+        try:
+            done = track_from_seeds(named, lambda f: self.seq.views[f], frames, anchors, options=opts,
+                                    fallback=fallback_options(opts), callback=relay, cancel=self.cancel,
+                                    predict="spline" if len(anchors) >= 2 else "previous")
+        except Cancelled as exc:
+            partial = {f: dict(p) for f, p in poses.items()}
+            for f, r in (exc.partial or {}).items():
+                partial[f] = {n: r.poses[n] for n in self.names}
+            self.check(z, partial)
+            raise
+        out = {f: dict(p) for f, p in poses.items()}
+        for f, r in done.items():
+            out[f] = {n: r.poses[n] for n in self.names}
+        self.timings["final_poses"] = self.timings.get("final_poses", 0.0) + time.perf_counter() - t
+        return out
 
     # -- LM over shape (and optionally poses) ---------------------------------------------------
     def lm(self, z, poses, tau, *, with_poses: bool, label: str):
@@ -611,7 +713,7 @@ class _Driver:
             # normal equations; poses eliminated by the Schur complement
             ns = seq.n_shape
             h = np.zeros((ns, ns))
-            g = w * z.copy()
+            g = w * (z - seq.prior_mean)
             h[np.diag_indices(ns)] += w
             pose_terms = []
             for r, jz, jp in blocks:
@@ -690,9 +792,9 @@ class _Driver:
         return x, poses, float(res.cost), terms_of.get(x.tobytes(), {}), bool(res.converged)
 
 
-def _frame_costs(seq: "_SequenceCost", z, poses, tau) -> dict:
+def _frame_costs(seq: "_SequenceCost", z, poses, tau, frames=None) -> dict:
     out = {}
-    for f in seq.frames:
+    for f in (seq.frames if frames is None else frames):
         lin = seq.frame_cost(z, f, tau).linearise([_state(poses[f][n]) for n in seq.names], jacobian=False)
         out[f] = lin.cost
     return out
@@ -716,7 +818,8 @@ def _limit_pose_step(dp, nb, max_rad=0.1, max_mm=40.0):
 def reconstruct_sequence(models: Mapping, views: Mapping, init_poses: Mapping, *,
                          options: ReconstructionOptions | None = None, frames=None,
                          callback: ProgressCallback | None = None, cancel: CancelToken | None = None,
-                         z0: Mapping | None = None, stage1: bool = True) -> ReconstructionResult:
+                         z0: Mapping | None = None, stage1: bool = True,
+                         prior_at_start: bool = False) -> ReconstructionResult:
     """Reconstruct the shape of one or two bones and their pose in every frame (see the module notes).
 
     models : ``{bone: ShapeModel}`` (one or two bones; model frames).
@@ -724,6 +827,10 @@ def reconstruct_sequence(models: Mapping, views: Mapping, init_poses: Mapping, *
     init_poses : ``{frame: {bone: Pose}}`` model -> camera 1, for every frame used.
     frames : the frames to use (default: every frame of ``init_poses``).
     z0 : optional starting standardised coefficients per bone (default the mean, 0).
+    prior_at_start : centre the shape prior on ``z0`` instead of the mean (``z0`` carries knowledge
+        the images lack, e.g. the single-plane size from the analyst's seeds: see
+        :func:`source_scale`; a prior about the mean would pull the shape back along the flat
+        size/depth valley).
     stage1 : run the first stage-1 pass (False: the initial poses are already registered with
         the starting shape).
     """
@@ -745,10 +852,14 @@ def reconstruct_sequence(models: Mapping, views: Mapping, init_poses: Mapping, *
                  for n, p in init_poses[f].items() if n in names} for f in frames}
     drv = _Driver([models[n] for n in names], views, frames, options, names, callback, cancel)
     z = np.concatenate([np.asarray((z0 or {}).get(n, np.zeros(models[n].n_params)), float) for n in names])
+    if prior_at_start:
+        drv.seq.prior_mean = z.copy()
     flags = {}
+    candidates = subsample_frames(frames, options.max_shape_frames)  # the rest is posed at the end
     if stage1:
-        poses, flags = drv.stage1(z, poses, first=True)
-    poses = drv.screen(z, poses)
+        poses, flags = drv.stage1(z, poses, first=True, frames=candidates)
+    poses = drv.screen(z, poses, frames=candidates)
+    shape_frames = list(drv.seq.active)
     taus = [float(t) for t in options.truncations_px]
     cost, terms, _ = drv.seq.evaluate(z, poses, taus[-1], jacobian=False)
     drv.report("stage 1 (mean shape)", z, poses, cost, terms)
@@ -758,9 +869,9 @@ def reconstruct_sequence(models: Mapping, views: Mapping, init_poses: Mapping, *
         drv.rounds = rnd + 1
         t = time.perf_counter()
         if options.strategy == "joint":
-            if rnd > 0:  # re-register every frame with the new shape (escapes per-frame local minima)
-                poses, flags = drv.stage1(z, poses, first=False)
-                poses = drv.screen(z, poses)
+            if rnd > 0:  # re-register every shape frame with the new shape (escapes per-frame local minima)
+                poses, flags = drv.stage1(z, poses, first=False, frames=shape_frames)
+                poses = drv.screen(z, poses, frames=shape_frames)
             for tau in taus:
                 z, poses, cost, terms, conv = drv.lm(z, poses, tau, with_poses=True, label=f"joint round {rnd + 1}")
             drv.timings["joint"] += time.perf_counter() - t
@@ -772,14 +883,26 @@ def reconstruct_sequence(models: Mapping, views: Mapping, init_poses: Mapping, *
                 else:
                     z, poses, cost, terms, conv = drv.pattern(z, poses, tau, label=f"stage 2 round {rnd + 1}")
             drv.timings["shape"] += time.perf_counter() - t
-            poses, flags = drv.stage1(z, poses, first=False)
+            poses, flags = drv.stage1(z, poses, first=False, frames=shape_frames)
             cost, terms, _ = drv.seq.evaluate(z, poses, taus[-1], jacobian=False)
             drv.report(f"stage 1 round {rnd + 1}", z, poses, cost, terms)
         if previous - cost < options.tol * max(previous, 1e-12):
             converged = True
             break
         previous = cost
+    poses = drv.pose_rest(z, poses, [f for f in frames if f not in drv.seq.active])
     res = drv.result(z, poses, cost, terms, converged=converged)
     res.flags = flags
     res.left_out = list(drv.left_out)
+    res.shape_frames = list(drv.seq.active)
     return res
+
+
+def subsample_frames(frames, most: int) -> list:
+    """At most ``most`` of ``frames`` (sorted), evenly spaced and including the first and last (0: all)."""
+    frames = sorted(int(f) for f in frames)
+    most = int(most)
+    if most <= 0 or len(frames) <= most:
+        return frames
+    picks = np.unique(np.linspace(0, len(frames) - 1, most).round().astype(int))
+    return [frames[i] for i in picks]

@@ -69,8 +69,16 @@ __all__ = ["add_reconstruct_parser", "cmd_reconstruct", "run_reconstruct", "METH
 
 METHODS = ("kpca", "pca", "lsd")
 WHO = "fluorokin reconstruct"
-#: Seed offset of a synth folder's frame 0 (mm, deg): the analyst's seed stand-in.
+#: Seed offset of a synth folder's seed frames (mm, deg, random directions): the analyst's seed stand-in.
 SEED_OFFSET = (2.0, 2.0)
+#: Seeded frames of a synth folder (evenly spaced, first and last included) and the offsets' random seed.
+N_SEEDS = 6
+SEED_RNG = 4
+#: Tracking flags that keep a synth folder's frame out of the reconstruction.
+LEAVE_OUT_FLAGS = ("pose_jump", "cost_outlier", "not_converged")
+#: Single plane: most re-checks of the size against the seeds, and the relative depth mismatch accepted.
+SIZE_ROUNDS = 2
+SIZE_TOL = 0.005
 
 
 def add_reconstruct_parser(subparsers) -> None:
@@ -91,6 +99,8 @@ def add_reconstruct_parser(subparsers) -> None:
     p.add_argument("--frames", help="frame ranges to use, e.g. 0-59 (default: every accepted frame)")
     p.add_argument("--accept-all", action="store_true",
                    help="session study: frames with a current pose count as accepted")
+    p.add_argument("--seeds", type=int, default=N_SEEDS,
+                   help="synth folder: evenly spaced seeded frames the mean shape is tracked from (default %(default)s)")
     p.add_argument("--progress", action="store_true", help="print progress on stderr")
     p.set_defaults(func=cmd_reconstruct)
 
@@ -99,7 +109,7 @@ def cmd_reconstruct(args) -> int:
     bones = [b.strip() for b in str(args.bones).split(",") if b.strip()]
     report = run_reconstruct(args.study, args.out, bones=bones, method=args.method, strategy=args.strategy,
                              shape_optimiser=args.shape_optimiser, components=args.components, sigma_mm=args.sigma,
-                             frames=args.frames, accept_all=args.accept_all,
+                             frames=args.frames, accept_all=args.accept_all, seeds=args.seeds,
                              progress=_stderr_progress if args.progress else None)
     parts = []
     for b in bones:
@@ -203,41 +213,95 @@ def _evidence(study, frames) -> dict:
     return out
 
 
-def _seed_and_track(study, truth, bones, meshes, progress, cancel):
-    """A synth folder: frame 0 seeded from the truth (moved by SEED_OFFSET), tracked with the mean
-    shape, all accepted. Returns ``(views, {})``."""
+def seed_frames(n_frames: int, n_seeds: int = N_SEEDS) -> list[int]:
+    """The analyst's seed frames of an ``n_frames`` sequence: ``n_seeds`` evenly spaced, first and last included."""
+    n, k = int(n_frames), int(n_seeds)
+    if k < 1:
+        raise ValueError(f"--seeds must be at least 1, got {n_seeds}")
+    if n < 1:
+        return []
+    return sorted({int(round(x)) for x in np.linspace(0, n - 1, min(k, n))})
+
+
+def _offset_about(pose, centre, mm: float, deg: float, rng):
+    """``pose`` moved by ``mm`` along and turned ``deg`` about two random directions (the rotation about
+    ``centre``, model frame)."""
     from recon.pose import Pose
-    from recon.reconstruct import ReconstructionOptions
-    from recon.track import track_sequence
     from scipy.spatial.transform import Rotation
 
+    u, v = rng.normal(size=(2, 3))
+    offset = np.eye(4)
+    offset[:3, :3] = Rotation.from_rotvec(np.radians(deg) * v / np.linalg.norm(v)).as_matrix()
+    offset[:3, 3] = mm * u / np.linalg.norm(u)
+    to_c, back = np.eye(4), np.eye(4)
+    to_c[:3, 3], back[:3, 3] = -np.asarray(centre, float), np.asarray(centre, float)
+    return Pose(pose.matrix @ back @ offset @ to_c)
+
+
+def _seed_and_track(study, truth, bones, meshes, progress, cancel, *, n_seeds: int = None, options=None):
+    """A synth folder: the analyst's seeds stood in for, the sequence tracked with the mean shape.
+
+    Seeds: :func:`seed_frames` (``n_seeds`` evenly spaced frames), each started from the truth moved by
+    SEED_OFFSET (2 mm / 2 deg, random directions, reproducible) and registered with the full
+    single-frame schedule (single-plane: ``starts="auto"``, tilts and mirrors), stored as ``seed`` poses.
+    Tracking: :func:`sessions.tracking.track_study` (the one study tracking path) from those seeds with
+    the reconstruction's :meth:`~recon.reconstruct.ReconstructionOptions.tracking_options`, the
+    full-schedule fallback and the spline predictor through the seeds. Tracked frames (not the seeds)
+    that the tracker or the sequence statistics flag (:data:`LEAVE_OUT_FLAGS`) are not accepted (left
+    out of the reconstruction) unless that would leave out more than half of the frames (a
+    sequence-wide problem: then all are kept, ``flagged_left_out`` False); every other tracked frame
+    is accepted. Returns ``(views, info)``."""
+    from recon.costs import model_centre
+    from recon.progress import Cancelled
+    from recon.register import register_frame
+    from recon.reconstruct import ReconstructionOptions
+
+    from .tracking import track_study
+
+    options = options or ReconstructionOptions()
+    t0 = time.perf_counter()
     frames = list(range(study.n_frames))
     views = _evidence(study, frames)
+    t_evidence = time.perf_counter() - t0
+    cams = study.camera_names()
     mm, deg = SEED_OFFSET
-    offset = np.eye(4)
-    offset[:3, :3] = Rotation.from_rotvec(np.radians(deg) * np.array([1.0, 1.0, 1.0]) / math.sqrt(3)).as_matrix()
-    offset[:3, 3] = mm * np.array([1.0, -1.0, 1.0]) / math.sqrt(3)
-    init = {}
-    for b in bones:
-        ref = study.pose(0, b, "reference")
-        if ref is None:
-            raise ValueError(f"{study.folder}: no truth pose of {b} in frame 0 to seed the tracking")
-        m = ref.pose.matrix
-        c = meshes[b].vertices.mean(axis=0)
-        to_c, back = np.eye(4), np.eye(4)
-        to_c[:3, 3], back[:3, 3] = -c, c  # rotate the seed about the bone's centroid
-        init[b] = Pose(m @ back @ offset @ to_c)
-    opts = ReconstructionOptions().stage1_options(True, len(views[0]))
-    if len(views[0]) == 1:  # single-plane tracking keeps the tilted and mirrored starts
+    rng = np.random.default_rng(SEED_RNG)
+    seeds, analyst = {}, {}
+    opts = options.stage1_options(True, len(views[0]))
+    if len(views[0]) == 1:  # single-plane seeds: the tilted and mirrored starts too
         opts = replace(opts, starts="auto")
-    tracked = track_sequence(meshes, lambda f: views[f], frames, init, options=opts, predict="previous",
-                             callback=progress, cancel=cancel)
+    for f in seed_frames(len(frames), N_SEEDS if n_seeds is None else n_seeds):
+        start = {}
+        for b in bones:
+            ref = study.pose(f, b, "reference")
+            if ref is None:
+                raise ValueError(f"{study.folder}: no truth pose of {b} in frame {f} to seed the tracking")
+            start[b] = _offset_about(ref.pose, model_centre(meshes[b]), mm, deg, rng)
+        res = register_frame(meshes, views[f], start, options=opts, cancel=cancel)
+        seeds[f] = {b: res.poses[b] for b in bones}
+        analyst[f] = start
+    for b in bones:  # the analyst's poses are the seeds; tracking starts from them registered
+        study.save_poses(b, {f: p[b] for f, p in analyst.items()}, "seed",
+                         source="fluorokin reconstruct: truth moved 2 mm / 2 deg (the analyst's seed)", who=WHO)
+    t_seeds = time.perf_counter() - t0 - t_evidence
+    run = track_study(study, bones=bones, seeds=seeds, predict="spline" if len(seeds) >= 2 else "previous",
+                      options=options.tracking_options(), meshes=meshes,
+                      evidence=lambda cam, f: (views[f][cams.index(cam)], False), who=WHO,
+                      source="fluorokin reconstruct tracking (mean shape)", callback=progress, cancel=cancel)
+    if run.cancelled:
+        raise Cancelled("reconstruction cancelled while tracking", None)
+    flagged = {f: sorted(set(run.review_flags(f)) & set(LEAVE_OUT_FLAGS)) for f in run.results if f not in seeds}
+    flagged = {f: v for f, v in flagged.items() if v}
+    good = [f for f in sorted(run.results) if f not in flagged]
+    kept_flagged = len(good) < len(run.results) / 2  # most frames flagged: a sequence-wide problem, keep them all
+    if kept_flagged:
+        good = sorted(run.results)
     for b in bones:
-        study.save_poses(b, {f: r.poses[b] for f, r in tracked.items()}, "optimised",
-                         source="fluorokin reconstruct tracking (mean shape)", who=WHO)
-        study.accept(list(tracked), b, who=WHO)
-    scales = {}
-    return views, scales
+        study.accept(good, b, who=WHO)
+    info = {"seed_frames": sorted(seeds), "flagged": {str(f): v for f, v in sorted(flagged.items())},
+            "flagged_left_out": not kept_flagged,
+            "seconds": {"evidence": t_evidence, "seeds": t_seeds, "track": run.seconds}}
+    return views, info
 
 
 def _accepted(study, bones, frames_text, accept_all: bool) -> dict:
@@ -366,10 +430,111 @@ def _evaluation(rec_vertices, true_mesh, mean_vertices) -> dict:
             "note": "eq. 19 over corresponding vertices after rigid superimposition (size kept)"}
 
 
+def _size_from_seeds(study, bones, models, init):
+    """Single plane: the bones' size from the analyst's seed poses (``(z0, init, info)``, unchanged when
+    no accepted frame has a seed).
+
+    One view cannot tell a bone's size (scaled about the source it projects the same), so the mean
+    shape registers at whatever depth suits its own size. Where the analyst seeded a frame that is
+    also accepted, :func:`recon.reconstruct.source_scale` compares the two depths; the start shape
+    becomes the mean scaled by that factor and every accepted pose is moved along with it
+    (:func:`recon.reconstruct.scaled_start`)."""
+    from recon.reconstruct import scaled_start, source_scale
+
+    from .tracking import study_seeds
+
+    seeds = study_seeds(study, bones, "seed", frames=list(init))
+    if not seeds:
+        return None, init, None
+    z0, info, new = {}, {}, {f: dict(p) for f, p in init.items()}
+    for b in bones:
+        scale = source_scale([seeds[f][b] for f in seeds], [init[f][b] for f in seeds])
+        z0[b], moved = scaled_start(models[b], {f: p[b] for f, p in init.items()}, scale)
+        for f, pose in moved.items():
+            new[f][b] = pose
+        info[b] = {"scale": scale, "z0": [float(v) for v in z0[b]]}
+    return z0, new, {"seed_frames": sorted(seeds), "bones": info,
+                     "note": "single plane: start shape = the mean scaled by the ratio of the seeds' distances from "
+                             "the source to the registered mean's"}
+
+
+def _rescale_rounds(study, bones, models, views, res, size, opts, progress, cancel, rounds: int = SIZE_ROUNDS,
+                    tol: float = SIZE_TOL):
+    """Single plane: re-check the size against the analyst's seeds with the reconstructed shape.
+
+    The reconstruction's poses of the seed frames are compared with the analyst's
+    (:func:`recon.reconstruct.source_scale`); if their depths still disagree by more than ``tol``
+    (relative: the joint stage slides along the flat size/depth valley), the shape and every pose
+    are scaled about the source once more (:func:`recon.reconstruct.scaled_start` from the current
+    shape) and the reconstruction is run again from there (no stage 1, prior about the rescaled
+    shape); at most ``rounds`` times. Each check is recorded in ``size["rounds"]``."""
+    from recon.reconstruct import reconstruct_sequence, scaled_start, source_scale
+
+    from .tracking import study_seeds
+
+    seeds = study_seeds(study, bones, "seed", frames=[f for f in size["seed_frames"] if f in res.poses])
+    size.setdefault("rounds", [])
+    for _ in range(int(rounds)):
+        scales = {b: source_scale([seeds[f][b] for f in seeds], [res.poses[f][b] for f in seeds]) for b in bones}
+        size["rounds"].append({b: float(v) for b, v in scales.items()})
+        if all(abs(v - 1.0) <= tol for v in scales.values()):
+            break
+        z0, init = {}, {f: dict(p) for f, p in res.poses.items()}
+        for b in bones:
+            z0[b], moved = scaled_start(models[b], {f: p[b] for f, p in res.poses.items()}, scales[b], z_base=res.z[b])
+            for f, pose in moved.items():
+                init[f][b] = pose
+        res = reconstruct_sequence(models, views, init, options=opts, callback=progress, cancel=cancel,
+                                   stage1=False, z0=z0, prior_at_start=True)
+    return res
+
+
+def _pose_error_summary(study, poses, bones, vertices) -> dict:
+    """Per bone and frame, the placed bone against the truth: ``world_rms_mm`` (eq. 19 without any
+    superimposition: the estimated shape at the estimated pose against the true mesh at the true
+    pose, corresponding vertices), the bone centroid's in-plane and depth offsets (camera 1) and the
+    rotation error; median / max over the frames and the per-frame values. ``vertices``: per bone
+    the estimated model-frame vertices (the bone alone)."""
+    from recon.accuracy import FLUOROSCOPIC_FROM_CAMERA, pose_errors
+
+    from .models import load_mesh
+
+    out = {}
+    keys = ("world_rms_mm", "inplane_mm", "depth_mm", "rotation_deg")
+    for b in bones:
+        tm = study.folder / "evaluation" / f"{b}_true.ply"
+        if not tm.is_file():
+            continue
+        true_v = load_mesh(tm).vertices
+        est_v = np.asarray(vertices[b], float)
+        if len(est_v) != len(true_v):
+            continue
+        rows = {}
+        for f in sorted(poses):
+            ref = study.pose(f, b, "reference")
+            if ref is None or b not in poses[f]:
+                continue
+            e, t = poses[f][b].apply(est_v), ref.pose.apply(true_v)
+            d = FLUOROSCOPIC_FROM_CAMERA @ (e.mean(axis=0) - t.mean(axis=0))
+            rot = float(np.linalg.norm(pose_errors(poses[f][b], ref.pose)[3:]))
+            rows[f] = (float(np.sqrt(np.mean(np.sum((e - t) ** 2, axis=1)))), float(np.hypot(d[0], d[1])),
+                       float(abs(d[2])), rot)
+        if not rows:
+            continue
+        arr = np.array(list(rows.values()))
+        out[b] = {"frames": len(rows),
+                  **{f"{k}_median": float(np.median(arr[:, j])) for j, k in enumerate(keys)},
+                  **{f"{k}_max": float(arr[:, j].max()) for j, k in enumerate(keys)},
+                  "per_frame": {str(f): [round(v, 3) for v in r] for f, r in rows.items()}}
+    return out
+
+
 def run_reconstruct(study_path, out, *, bones=("femur", "tibia"), method: str = "pca", strategy: str = "joint",
                     shape_optimiser: str = "gn", components: int = 10, sigma_mm: float = 200.0, frames=None,
-                    accept_all: bool = False, progress=None, cancel=None, populations=None, options=None) -> dict:
-    """Run the command; returns the report (also written to ``out/report.json``)."""
+                    accept_all: bool = False, progress=None, cancel=None, populations=None, options=None,
+                    seeds: int = N_SEEDS) -> dict:
+    """Run the command; returns the report (also written to ``out/report.json``). ``seeds``: seeded
+    frames of a synth folder (:func:`seed_frames`)."""
     from recon.reconstruct import ReconstructionOptions, reconstruct_sequence
 
     from .models import load_mesh, save_mesh
@@ -405,13 +570,15 @@ def run_reconstruct(study_path, out, *, bones=("femur", "tibia"), method: str = 
 
         # cheap checks first: the vertex counts, then (session study) the accepted frames and the view
         build("template")
+        opts = options or ReconstructionOptions(strategy=strategy, shape_optimiser=shape_optimiser)
         t_track = time.perf_counter()
         views = None
         models = None
+        tracking = None
         if imported:
             models, model_info = build("template" if method == "lsd" else method)
-            views, _ = _seed_and_track(study, truth, bones, {b: m.template for b, m in models.items()},
-                                            progress, cancel)
+            views, tracking = _seed_and_track(study, truth, bones, {b: m.template for b, m in models.items()},
+                                              progress, cancel, n_seeds=seeds, options=opts)
         t_track = time.perf_counter() - t_track
         init = _accepted(study, bones, frames, accept_all)
         if views is None:
@@ -422,17 +589,25 @@ def run_reconstruct(study_path, out, *, bones=("femur", "tibia"), method: str = 
         if models is None:
             models, model_info = build("template" if method == "lsd" else method)
         templates = {b: models[b].template for b in bones}  # with attached bones (the tibia's fibula)
-        opts = options or ReconstructionOptions(strategy=strategy, shape_optimiser=shape_optimiser)
+        first_pass = {f: dict(p) for f, p in init.items()}
+        z0, size = None, None
+        if method != "lsd" and len(study.camera_names()) == 1:
+            z0, init, size = _size_from_seeds(study, bones, models, init)
+        start = {f: dict(p) for f, p in init.items()}
         left_out, history, timings = [], [], {}
         if method == "lsd":
             meshes, poses, lsd_frames = _lsd(study, bones, models, views, init)
             z = {}
+            shape_frames = sorted(lsd_frames.values())
             timings = {"lsd": time.perf_counter() - t_start}
         else:
             res = reconstruct_sequence(models, views, init, options=opts, callback=progress, cancel=cancel,
-                                       stage1=not imported)
+                                       stage1=not imported, z0=z0, prior_at_start=z0 is not None)
+            if size is not None:
+                res = _rescale_rounds(study, bones, models, views, res, size, opts, progress, cancel)
             meshes, poses, z = res.meshes, res.poses, res.z
             left_out, history, timings = res.left_out, res.history, res.timings
+            shape_frames = res.shape_frames
             lsd_frames = None
         timings = {**timings, "tracking": t_track}
 
@@ -440,7 +615,23 @@ def run_reconstruct(study_path, out, *, bones=("femur", "tibia"), method: str = 
         report = {"study": str(src), "method": method, "bones": {}, "frames": sorted(poses),
                   "frames_left_out": left_out, "frames_out_of_view": out_of_view, "views": len(study.camera_names()),
                   "strategy": strategy if method != "lsd" else None,
-                  "imported_synthetic": bool(imported), "history": history}
+                  "imported_synthetic": bool(imported), "history": history, "shape_frames": shape_frames}
+        if tracking is not None:
+            report["tracking"] = tracking
+        if size is not None:
+            report["size_from_seeds"] = size
+        if truth is not None:
+            nb = {b: models[b].n_bone_vertices for b in bones}
+            report["pose_errors"] = {
+                "first_pass": _pose_error_summary(study, first_pass, bones,
+                                                  {b: templates[b].vertices[:nb[b]] for b in bones}),
+                "final": _pose_error_summary(study, poses, bones, {b: meshes[b].vertices for b in bones}),
+                **({"scaled_start": _pose_error_summary(study, start, bones,
+                                                        {b: models[b].vertices(z0[b])[:nb[b]] for b in bones})}
+                   if z0 is not None else {}),
+                "note": "first pass: the mean shape at the tracked poses; final: the reconstructed shape at its poses; "
+                        "against the true mesh at the true pose: world RMS over corresponding vertices, the centroid's "
+                        "in-plane |x, y| and depth |z| offsets (camera 1) and the rotation error"}
         for b in bones:
             save_mesh(staging / f"{b}.ply", meshes[b])
             entry = {"file": f"{b}.ply", "n_vertices": int(meshes[b].n_vertices), "model": model_info[b]}
@@ -497,5 +688,19 @@ def _markdown(report: dict) -> str:
         f = (lambda v: f"{v:.2f}" if isinstance(v, (int, float)) else "-")
         lines.append(f"| {b} | {e['n_vertices']} | {f(ev.get('rms_mm'))} | {f(ev.get('mean_shape_rms_mm'))} | "
                      f"{f((ev.get('p2s_mm') or {}).get('mean'))} |")
+    pe = report.get("pose_errors")
+    if pe:
+        lines += ["", "| placed bone vs truth | bone | world RMS mm median / max | centroid in-plane mm median / max | "
+                      "depth mm median / max | rotation deg median / max |", "|---|---|---|---|---|---|"]
+        for stage in ("first_pass", "scaled_start", "final"):
+            for b, e in pe.get(stage, {}).items():
+                lines.append(f"| {stage.replace('_', ' ')} | {b} | {e['world_rms_mm_median']:.2f} / {e['world_rms_mm_max']:.2f} | "
+                             f"{e['inplane_mm_median']:.2f} / {e['inplane_mm_max']:.2f} | "
+                             f"{e['depth_mm_median']:.2f} / {e['depth_mm_max']:.2f} | "
+                             f"{e['rotation_deg_median']:.2f} / {e['rotation_deg_max']:.2f} |")
+    tr = report.get("tracking")
+    if tr:
+        lines += ["", f"tracking: seeds {tr['seed_frames']}, flagged and left out: "
+                      + (", ".join(f"{f} ({'/'.join(v)})" for f, v in tr["flagged"].items()) or "none")]
     lines += ["", "timings (s): " + ", ".join(f"{k} {v:.1f}" for k, v in report["timings_s"].items()), ""]
     return "\n".join(lines)
