@@ -320,10 +320,24 @@ def _reconstruct_case(populations, workdir: Path, subject: int, frames: int, vie
     row = {"subject": int(subject), "views": int(views), "frames": int(frames), "seconds": seconds,
            "timings_s": rep["timings_s"], "frames_used": len(rep["frames"]),
            "frames_left_out": rep["frames_left_out"], "frames_out_of_view": rep.get("frames_out_of_view", [])}
+    tr = rep.get("tracking") or {}
+    row["seed_frames"] = tr.get("seed_frames")
+    row["tracking_flagged_left_out"] = sorted(int(f) for f in tr.get("flagged", {})) if tr.get("flagged_left_out") else []
+    row["shape_frames"] = len(rep.get("shape_frames") or [])
+    pe = rep.get("pose_errors") or {}
+    size = rep.get("size_from_seeds") or {}
     for b, e in rep["bones"].items():
         ev = e["evaluation"]
         row[b] = {"rms_mm": ev["rms_mm"], "mean_shape_rms_mm": ev["mean_shape_rms_mm"],
                   "p2s_mean_mm": ev["p2s_mm"]["mean"], "p2s_max_mm": ev["p2s_mm"]["max"]}
+        for stage in ("first_pass", "final"):  # the placed bone against the truth, per frame
+            st = (pe.get(stage) or {}).get(b)
+            if st:
+                row[b][stage] = {k: v for k, v in st.items() if k != "per_frame"}
+        if b in size.get("bones", {}):
+            row[b]["size_from_seeds"] = size["bones"][b]["scale"]
+        if (tr.get("fitted_scales") or {}).get(b) is not None:
+            row[b]["fitted_scale"] = tr["fitted_scales"][b]
     shutil.rmtree(synth, ignore_errors=True)  # derived from the population: never kept
     shutil.rmtree(workdir / f"out_s{subject}_v{views}_f{frames}", ignore_errors=True)
     return row
@@ -338,7 +352,9 @@ def table1(populations: dict, subjects, *, frames: int = 60, views=(1, 2), metho
     out = {"method": method, "frames": int(frames), "image_size": [int(width), int(height)],
            "subjects": [int(s) for s in subjects], "views": {}, "targets_mm": TABLE1_TARGETS_MM,
            "note": ("RMS = eq. 19 over corresponding vertices of the whole bone after rigid superimposition (size "
-                    "kept); seeds: frame 0 2 mm / 2 deg off the truth, then tracking with the mean shape")}
+                    "kept); seeds: 6 evenly spaced frames 2 mm / 2 deg off the truth (the analyst's), registered, then "
+                    "tracking (single plane: the mean, its size from the seeds' depths; biplane: the mean scaled by "
+                    "the seeds' fitted scale factor)")}
     with tempfile.TemporaryDirectory(prefix="fluorokin-table1-") as tmp:
         work = Path(tmp)
         for v in views:
@@ -503,6 +519,18 @@ def format_table(report: dict) -> str:
             target = t1["targets_mm"].get(int(v), t1["targets_mm"].get(str(v)))
             ok = "met" if sm["femur"]["meets_target"] and sm["tibia"]["meets_target"] else "MISSED"
             lines.append(f"target {v} view(s): mean <= {target} mm per bone: {ok}")
+        lines += ["", "first pass (mean shape; biplane: scaled by the seeds' fitted scale) and final reconstruction, "
+                      "placed bone vs truth, world RMS mm median / max over the frames (no superimposition):", "",
+                  "| views | subject | femur first pass | femur final | tibia first pass | tibia final | left out |",
+                  "|---|---|---|---|---|---|---|"]
+        for v in views:
+            for r in t1["views"][v]["rows"]:
+                def cell(b, stage, r=r):
+                    e = r[b].get(stage)
+                    return f"{e['world_rms_mm_median']:.1f} / {e['world_rms_mm_max']:.1f}" if e else "-"
+                lines.append(f"| {v} | {r['subject']} | {cell('femur', 'first_pass')} | {cell('femur', 'final')} | "
+                             f"{cell('tibia', 'first_pass')} | {cell('tibia', 'final')} | "
+                             f"{len(r.get('tracking_flagged_left_out') or [])} |")
         if t1.get("timing_run"):
             tr = t1["timing_run"]
             lines.append(f"{tr['frames']}-frame two-bone single-plane run (subject {tr['subject']}): {tr['seconds']:.0f} s "

@@ -54,12 +54,14 @@ most accepted frames, a study model whose vertex count does not match the shape 
 from __future__ import annotations
 
 import json
-import math
 import os
 import shutil
+import signal
 import sys
+import threading
 import time
 import uuid
+from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
 
@@ -99,18 +101,62 @@ def add_reconstruct_parser(subparsers) -> None:
     p.add_argument("--frames", help="frame ranges to use, e.g. 0-59 (default: every accepted frame)")
     p.add_argument("--accept-all", action="store_true",
                    help="session study: frames with a current pose count as accepted")
+    p.add_argument("--shape-frames", type=int, default=None,
+                   help="most frames in the shape stage, evenly spaced (0: all; default 30); the others are "
+                        "posed afterwards with the final shape")
     p.add_argument("--seeds", type=int, default=N_SEEDS,
                    help="synth folder: evenly spaced seeded frames the mean shape is tracked from (default %(default)s)")
     p.add_argument("--progress", action="store_true", help="print progress on stderr")
     p.set_defaults(func=cmd_reconstruct)
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM arrived: ``fluorokin reconstruct`` stops as on Ctrl-C (its clean-up runs; exit 130)."""
+
+
+@contextmanager
+def _sigterm_raises():
+    """In the main thread, SIGTERM raises :class:`Terminated` (so the staging folder is removed and the
+    study closed, as for Ctrl-C) until the block ends; elsewhere a no-op. Yields a
+    :class:`recon.progress.CancelToken` that SIGTERM also sets (an exception raised while Python runs
+    a finaliser or a C callback is only printed, so the engine's cancellation stops the run then;
+    :class:`~recon.progress.Cancelled` after SIGTERM becomes :class:`Terminated`)."""
+    from recon.progress import Cancelled, CancelToken
+
+    token = CancelToken()
+    if threading.current_thread() is not threading.main_thread():
+        yield token
+        return
+
+    def handler(signum, frame):
+        token.cancel()
+        raise Terminated(f"terminated by signal {signum}")
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield token
+    except Cancelled:
+        if token.cancelled:
+            raise Terminated("terminated by SIGTERM") from None
+        raise
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def cmd_reconstruct(args) -> int:
     bones = [b.strip() for b in str(args.bones).split(",") if b.strip()]
-    report = run_reconstruct(args.study, args.out, bones=bones, method=args.method, strategy=args.strategy,
-                             shape_optimiser=args.shape_optimiser, components=args.components, sigma_mm=args.sigma,
-                             frames=args.frames, accept_all=args.accept_all, seeds=args.seeds,
-                             progress=_stderr_progress if args.progress else None)
+    opts = None
+    if args.shape_frames is not None:
+        from recon.reconstruct import ReconstructionOptions
+
+        opts = ReconstructionOptions(strategy=args.strategy, shape_optimiser=args.shape_optimiser,
+                                     max_shape_frames=args.shape_frames)
+    with _sigterm_raises() as token:
+        report = run_reconstruct(args.study, args.out, bones=bones, method=args.method, strategy=args.strategy,
+                                 shape_optimiser=args.shape_optimiser, components=args.components,
+                                 sigma_mm=args.sigma, frames=args.frames, accept_all=args.accept_all,
+                                 seeds=args.seeds, options=opts, cancel=token,
+                                 progress=_stderr_progress if args.progress else None)
     parts = []
     for b in bones:
         ev = report["bones"][b].get("evaluation")
@@ -238,27 +284,35 @@ def _offset_about(pose, centre, mm: float, deg: float, rng):
     return Pose(pose.matrix @ back @ offset @ to_c)
 
 
-def _seed_and_track(study, truth, bones, meshes, progress, cancel, *, n_seeds: int = None, options=None):
+def _seed_and_track(study, truth, bones, models, progress, cancel, *, n_seeds: int = None, options=None):
     """A synth folder: the analyst's seeds stood in for, the sequence tracked with the mean shape.
 
     Seeds: :func:`seed_frames` (``n_seeds`` evenly spaced frames), each started from the truth moved by
-    SEED_OFFSET (2 mm / 2 deg, random directions, reproducible) and registered with the full
-    single-frame schedule (single-plane: ``starts="auto"``, tilts and mirrors), stored as ``seed`` poses.
+    SEED_OFFSET (2 mm / 2 deg, random directions, reproducible; stored as the study's ``seed`` poses)
+    and registered with the mean shape, full single-frame schedule (single plane: ``starts="auto"``,
+    tilts and mirrors; biplane: with Zhang's scale factor, ``fit_scale``). Biplane: the median fitted
+    scale per bone gives the start shape (:func:`recon.reconstruct.shape_from_scale` about the model
+    origin), the seeds are registered once more with it and it is what is tracked (returned as
+    ``z0``); single plane (size invisible): the mean is tracked, ``z0`` is None and the size comes from
+    the seeds' depths afterwards (:func:`_size_from_seeds`).
     Tracking: :func:`sessions.tracking.track_study` (the one study tracking path) from those seeds with
     the reconstruction's :meth:`~recon.reconstruct.ReconstructionOptions.tracking_options`, the
     full-schedule fallback and the spline predictor through the seeds. Tracked frames (not the seeds)
-    that the tracker or the sequence statistics flag (:data:`LEAVE_OUT_FLAGS`) are not accepted (left
-    out of the reconstruction) unless that would leave out more than half of the frames (a
+    that the tracker or the sequence statistics flag (:data:`LEAVE_OUT_FLAGS`; the sequence flags only
+    with :data:`recon.track.MIN_FRAMES_FOR_STATISTICS` frames or more) are not accepted (left out of
+    the reconstruction) unless that would leave out more than half of the frames (a
     sequence-wide problem: then all are kept, ``flagged_left_out`` False); every other tracked frame
-    is accepted. Returns ``(views, info)``."""
+    is accepted. Returns ``(views, info, z0)``."""
     from recon.costs import model_centre
+    from recon.pose import Pose
     from recon.progress import Cancelled
     from recon.register import register_frame
-    from recon.reconstruct import ReconstructionOptions
+    from recon.reconstruct import ReconstructionOptions, shape_from_scale
 
     from .tracking import track_study
 
     options = options or ReconstructionOptions()
+    meshes = {b: models[b].template for b in bones}  # with attached bones (the tibia's fibula)
     t0 = time.perf_counter()
     frames = list(range(study.n_frames))
     views = _evidence(study, frames)
@@ -267,9 +321,11 @@ def _seed_and_track(study, truth, bones, meshes, progress, cancel, *, n_seeds: i
     mm, deg = SEED_OFFSET
     rng = np.random.default_rng(SEED_RNG)
     seeds, analyst = {}, {}
+    single = len(views[0]) == 1
     opts = options.stage1_options(True, len(views[0]))
-    if len(views[0]) == 1:  # single-plane seeds: the tilted and mirrored starts too
-        opts = replace(opts, starts="auto")
+    # single plane: tilted and mirrored starts too (the mean slides far along the depth to fit its size);
+    # two views tell the size: Zhang's scale factor
+    opts = replace(opts, starts="auto") if single else replace(opts, fit_scale=True)
     for f in seed_frames(len(frames), N_SEEDS if n_seeds is None else n_seeds):
         start = {}
         for b in bones:
@@ -278,19 +334,39 @@ def _seed_and_track(study, truth, bones, meshes, progress, cancel, *, n_seeds: i
                 raise ValueError(f"{study.folder}: no truth pose of {b} in frame {f} to seed the tracking")
             start[b] = _offset_about(ref.pose, model_centre(meshes[b]), mm, deg, rng)
         res = register_frame(meshes, views[f], start, options=opts, cancel=cancel)
-        seeds[f] = {b: res.poses[b] for b in bones}
+        seeds[f] = res
         analyst[f] = start
+    # biplane: the size from the fitted scale factors, and the mean scaled by it is tracked; single
+    # plane: the mean is tracked and the size comes later from the depths (_size_from_seeds)
+    scales, z0, scaled, offsets = {}, None, dict(meshes), {}
+    if not single:
+        z0 = {}
+        for b in bones:
+            scales[b] = float(np.median([(r.scales or {}).get(b, 1.0) for r in seeds.values()]))
+            # about the model origin (the anatomical origin, near the joint, where the analyst placed it)
+            z0[b], offsets[b] = shape_from_scale(models[b], scales[b], centre=np.zeros(3))
+            scaled[b] = models[b].mesh(z0[b])
+        again = replace(opts, fit_scale=False, depth_search_mm=0.0)
+        for f in list(seeds):  # the seeds once more with the scaled shape, from the analyst's pose
+            start = {b: Pose.from_rt(p.rotation, p.rotation @ offsets[b] + p.translation_mm)
+                     for b, p in analyst[f].items()}
+            seeds[f] = register_frame(scaled, views[f], start, options=again, cancel=cancel)
+    seeds = {f: {b: r.poses[b] for b in bones} for f, r in seeds.items()}
     for b in bones:  # the analyst's poses are the seeds; tracking starts from them registered
         study.save_poses(b, {f: p[b] for f, p in analyst.items()}, "seed",
                          source="fluorokin reconstruct: truth moved 2 mm / 2 deg (the analyst's seed)", who=WHO)
     t_seeds = time.perf_counter() - t0 - t_evidence
     run = track_study(study, bones=bones, seeds=seeds, predict="spline" if len(seeds) >= 2 else "previous",
-                      options=options.tracking_options(), meshes=meshes,
+                      options=options.tracking_options(), meshes=scaled,
                       evidence=lambda cam, f: (views[f][cams.index(cam)], False), who=WHO,
-                      source="fluorokin reconstruct tracking (mean shape)", callback=progress, cancel=cancel)
+                      source="fluorokin reconstruct tracking (mean shape scaled to the seeds)", callback=progress,
+                      cancel=cancel)
     if run.cancelled:
         raise Cancelled("reconstruction cancelled while tracking", None)
-    flagged = {f: sorted(set(run.review_flags(f)) & set(LEAVE_OUT_FLAGS)) for f in run.results if f not in seeds}
+    from recon.track import MIN_FRAMES_FOR_STATISTICS
+
+    leave_out = set(LEAVE_OUT_FLAGS) if len(run.results) >= MIN_FRAMES_FOR_STATISTICS else {"not_converged"}
+    flagged = {f: sorted(set(run.review_flags(f)) & leave_out) for f in run.results if f not in seeds}
     flagged = {f: v for f, v in flagged.items() if v}
     good = [f for f in sorted(run.results) if f not in flagged]
     kept_flagged = len(good) < len(run.results) / 2  # most frames flagged: a sequence-wide problem, keep them all
@@ -299,9 +375,9 @@ def _seed_and_track(study, truth, bones, meshes, progress, cancel, *, n_seeds: i
     for b in bones:
         study.accept(good, b, who=WHO)
     info = {"seed_frames": sorted(seeds), "flagged": {str(f): v for f, v in sorted(flagged.items())},
-            "flagged_left_out": not kept_flagged,
+            "flagged_left_out": not kept_flagged, "fitted_scales": scales or None,
             "seconds": {"evidence": t_evidence, "seeds": t_seeds, "track": run.seconds}}
-    return views, info
+    return views, info, z0
 
 
 def _accepted(study, bones, frames_text, accept_all: bool) -> dict:
@@ -574,11 +650,11 @@ def run_reconstruct(study_path, out, *, bones=("femur", "tibia"), method: str = 
         t_track = time.perf_counter()
         views = None
         models = None
-        tracking = None
+        tracking = z_tracked = None
         if imported:
             models, model_info = build("template" if method == "lsd" else method)
-            views, tracking = _seed_and_track(study, truth, bones, {b: m.template for b, m in models.items()},
-                                              progress, cancel, n_seeds=seeds, options=opts)
+            views, tracking, z_tracked = _seed_and_track(study, truth, bones, models, progress, cancel, n_seeds=seeds,
+                                                         options=opts)
         t_track = time.perf_counter() - t_track
         init = _accepted(study, bones, frames, accept_all)
         if views is None:
@@ -591,9 +667,13 @@ def run_reconstruct(study_path, out, *, bones=("femur", "tibia"), method: str = 
         templates = {b: models[b].template for b in bones}  # with attached bones (the tibia's fibula)
         first_pass = {f: dict(p) for f, p in init.items()}
         z0, size = None, None
-        if method != "lsd" and len(study.camera_names()) == 1:
+        if z_tracked is not None and method != "lsd":  # biplane synth: tracked with the mean scaled to the seeds
+            z0 = z_tracked
+        elif method != "lsd" and len(study.camera_names()) == 1:
             z0, init, size = _size_from_seeds(study, bones, models, init)
         start = {f: dict(p) for f, p in init.items()}
+        first_shape = {b: models[b].vertices(z_tracked[b] if z_tracked else np.zeros(models[b].n_params))
+                       [:models[b].n_bone_vertices] for b in bones}
         left_out, history, timings = [], [], {}
         if method == "lsd":
             meshes, poses, lsd_frames = _lsd(study, bones, models, views, init)
@@ -623,12 +703,11 @@ def run_reconstruct(study_path, out, *, bones=("femur", "tibia"), method: str = 
         if truth is not None:
             nb = {b: models[b].n_bone_vertices for b in bones}
             report["pose_errors"] = {
-                "first_pass": _pose_error_summary(study, first_pass, bones,
-                                                  {b: templates[b].vertices[:nb[b]] for b in bones}),
+                "first_pass": _pose_error_summary(study, first_pass, bones, first_shape),
                 "final": _pose_error_summary(study, poses, bones, {b: meshes[b].vertices for b in bones}),
                 **({"scaled_start": _pose_error_summary(study, start, bones,
                                                         {b: models[b].vertices(z0[b])[:nb[b]] for b in bones})}
-                   if z0 is not None else {}),
+                   if size is not None else {}),
                 "note": "first pass: the mean shape at the tracked poses; final: the reconstructed shape at its poses; "
                         "against the true mesh at the true pose: world RMS over corresponding vertices, the centroid's "
                         "in-plane |x, y| and depth |z| offsets (camera 1) and the rotation error"}

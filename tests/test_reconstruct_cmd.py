@@ -69,6 +69,12 @@ def test_synth_folder_reconstruction_writes_meshes_poses_and_report(tmp_path, sy
         print(b, ev["mean_shape_rms_mm"], "->", ev["rms_mm"])
         assert ev["rms_mm"] < ev["mean_shape_rms_mm"]  # accuracy: tests/test_reconstruct.py and the benchmark
     assert "RMS mm" in (out / "report.md").read_text()
+    # the first pass: every frame a seed here (4 frames, 6 seeds), the size from the seeds' depths
+    assert report["tracking"]["seed_frames"] == [0, 1, 2, 3]
+    assert set(report["size_from_seeds"]["bones"]) == {"femur", "tibia"}
+    for stage in ("first_pass", "final"):
+        e = report["pose_errors"][stage]["femur"]
+        assert e["frames"] == 4 and e["world_rms_mm_max"] >= e["world_rms_mm_median"] > 0
     poses = json.loads((out / "poses.json").read_text())
     assert set(poses["frames"]) == {"0", "1", "2", "3"} and len(poses["frames"]["0"]["femur"]["matrix"]) == 4
     lines = (out / "poses.tra").read_text().splitlines()
@@ -79,6 +85,46 @@ def test_synth_folder_reconstruction_writes_meshes_poses_and_report(tmp_path, sy
         assert {m["bone"] for m in study.meshes()} == {"femur", "tibia"}
         assert [r["method"] for r in study.shape_results("tibia")] == ["pca"]
     assert not any(p.name.startswith(".out.tmp") for p in tmp_path.iterdir())
+
+
+@pytest.mark.network
+def test_tracked_frames_outside_the_shape_stage_get_poses_of_the_final_shape(tmp_path, synth_single, population):
+    """Two seeds (frames 0 and 3), frames 1-2 tracked with the mean; a shape stage over 2 frames: the
+    other accepted frames are posed afterwards with the reconstructed shape."""
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(synth_single), "--out", str(out), "--seeds", "2", "--shape-frames", "2"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["tracking"]["seed_frames"] == [0, 3]
+    used = report["frames"]
+    assert len(report["shape_frames"]) == 2 and set(report["shape_frames"]) < set(used)
+    assert report["timings_s"]["final_poses"] > 0
+    poses = json.loads((out / "poses.json").read_text())
+    assert {int(f) for f in poses["frames"]} == set(used)
+    from sessions.store import Study
+
+    with Study.open(out / "study") as study:  # the analyst's seeds are kept as seed poses
+        assert sorted(f for f in range(study.n_frames) if study.pose(f, "femur", "seed") is not None) == [0, 3]
+
+
+@pytest.mark.network
+def test_sigterm_leaves_no_staging_folder(tmp_path, synth_single):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "viewer.cli", "reconstruct", str(synth_single), "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not any(p.name.startswith(".out.tmp") for p in tmp_path.iterdir()):
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.05)
+    time.sleep(1.0)  # inside the run
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "interrupted" in err, err[-2000:]
+    assert not out.exists() and not any(p.name.startswith(".out.tmp") for p in tmp_path.iterdir())
 
 
 @pytest.mark.network
