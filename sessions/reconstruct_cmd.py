@@ -78,9 +78,6 @@ N_SEEDS = 6
 SEED_RNG = 4
 #: Tracking flags that keep a synth folder's frame out of the reconstruction.
 LEAVE_OUT_FLAGS = ("pose_jump", "cost_outlier", "not_converged")
-#: Single plane: most re-checks of the size against the seeds, and the relative depth mismatch accepted.
-SIZE_ROUNDS = 2
-SIZE_TOL = 0.005
 
 
 def add_reconstruct_parser(subparsers) -> None:
@@ -294,7 +291,7 @@ def _seed_and_track(study, truth, bones, models, progress, cancel, *, n_seeds: i
     scale per bone gives the start shape (:func:`recon.reconstruct.shape_from_scale` about the model
     origin), the seeds are registered once more with it and it is what is tracked (returned as
     ``z0``); single plane (size invisible): the mean is tracked, ``z0`` is None and the size comes from
-    the seeds' depths afterwards (:func:`_size_from_seeds`).
+    the seeds' depths afterwards (:func:`sessions.reconstruction.size_from_seeds`).
     Tracking: :func:`sessions.tracking.track_study` (the one study tracking path) from those seeds with
     the reconstruction's :meth:`~recon.reconstruct.ReconstructionOptions.tracking_options`, the
     full-schedule fallback and the spline predictor through the seeds. Tracked frames (not the seeds)
@@ -337,7 +334,7 @@ def _seed_and_track(study, truth, bones, models, progress, cancel, *, n_seeds: i
         seeds[f] = res
         analyst[f] = start
     # biplane: the size from the fitted scale factors, and the mean scaled by it is tracked; single
-    # plane: the mean is tracked and the size comes later from the depths (_size_from_seeds)
+    # plane: the mean is tracked and the size comes later from the depths (reconstruction.size_from_seeds)
     scales, z0, scaled, offsets = {}, None, dict(meshes), {}
     if not single:
         z0 = {}
@@ -506,65 +503,6 @@ def _evaluation(rec_vertices, true_mesh, mean_vertices) -> dict:
             "note": "eq. 19 over corresponding vertices after rigid superimposition (size kept)"}
 
 
-def _size_from_seeds(study, bones, models, init):
-    """Single plane: the bones' size from the analyst's seed poses (``(z0, init, info)``, unchanged when
-    no accepted frame has a seed).
-
-    One view cannot tell a bone's size (scaled about the source it projects the same), so the mean
-    shape registers at whatever depth suits its own size. Where the analyst seeded a frame that is
-    also accepted, :func:`recon.reconstruct.source_scale` compares the two depths; the start shape
-    becomes the mean scaled by that factor and every accepted pose is moved along with it
-    (:func:`recon.reconstruct.scaled_start`)."""
-    from recon.reconstruct import scaled_start, source_scale
-
-    from .tracking import study_seeds
-
-    seeds = study_seeds(study, bones, "seed", frames=list(init))
-    if not seeds:
-        return None, init, None
-    z0, info, new = {}, {}, {f: dict(p) for f, p in init.items()}
-    for b in bones:
-        scale = source_scale([seeds[f][b] for f in seeds], [init[f][b] for f in seeds])
-        z0[b], moved = scaled_start(models[b], {f: p[b] for f, p in init.items()}, scale)
-        for f, pose in moved.items():
-            new[f][b] = pose
-        info[b] = {"scale": scale, "z0": [float(v) for v in z0[b]]}
-    return z0, new, {"seed_frames": sorted(seeds), "bones": info,
-                     "note": "single plane: start shape = the mean scaled by the ratio of the seeds' distances from "
-                             "the source to the registered mean's"}
-
-
-def _rescale_rounds(study, bones, models, views, res, size, opts, progress, cancel, rounds: int = SIZE_ROUNDS,
-                    tol: float = SIZE_TOL):
-    """Single plane: re-check the size against the analyst's seeds with the reconstructed shape.
-
-    The reconstruction's poses of the seed frames are compared with the analyst's
-    (:func:`recon.reconstruct.source_scale`); if their depths still disagree by more than ``tol``
-    (relative: the joint stage slides along the flat size/depth valley), the shape and every pose
-    are scaled about the source once more (:func:`recon.reconstruct.scaled_start` from the current
-    shape) and the reconstruction is run again from there (no stage 1, prior about the rescaled
-    shape); at most ``rounds`` times. Each check is recorded in ``size["rounds"]``."""
-    from recon.reconstruct import reconstruct_sequence, scaled_start, source_scale
-
-    from .tracking import study_seeds
-
-    seeds = study_seeds(study, bones, "seed", frames=[f for f in size["seed_frames"] if f in res.poses])
-    size.setdefault("rounds", [])
-    for _ in range(int(rounds)):
-        scales = {b: source_scale([seeds[f][b] for f in seeds], [res.poses[f][b] for f in seeds]) for b in bones}
-        size["rounds"].append({b: float(v) for b, v in scales.items()})
-        if all(abs(v - 1.0) <= tol for v in scales.values()):
-            break
-        z0, init = {}, {f: dict(p) for f, p in res.poses.items()}
-        for b in bones:
-            z0[b], moved = scaled_start(models[b], {f: p[b] for f, p in res.poses.items()}, scales[b], z_base=res.z[b])
-            for f, pose in moved.items():
-                init[f][b] = pose
-        res = reconstruct_sequence(models, views, init, options=opts, callback=progress, cancel=cancel,
-                                   stage1=False, z0=z0, prior_at_start=True)
-    return res
-
-
 def _pose_error_summary(study, poses, bones, vertices) -> dict:
     """Per bone and frame, the placed bone against the truth: ``world_rms_mm`` (eq. 19 without any
     superimposition: the estimated shape at the estimated pose against the true mesh at the true
@@ -611,9 +549,11 @@ def run_reconstruct(study_path, out, *, bones=("femur", "tibia"), method: str = 
                     seeds: int = N_SEEDS) -> dict:
     """Run the command; returns the report (also written to ``out/report.json``). ``seeds``: seeded
     frames of a synth folder (:func:`seed_frames`)."""
-    from recon.reconstruct import ReconstructionOptions, reconstruct_sequence
+    from recon.reconstruct import ReconstructionOptions
 
     from .models import load_mesh, save_mesh
+    from .reconstruction import solve
+    from .tracking import study_seeds
     from .pose_files import write_tra
 
     t_start = time.perf_counter()
@@ -666,25 +606,20 @@ def run_reconstruct(study_path, out, *, bones=("femur", "tibia"), method: str = 
             models, model_info = build("template" if method == "lsd" else method)
         templates = {b: models[b].template for b in bones}  # with attached bones (the tibia's fibula)
         first_pass = {f: dict(p) for f, p in init.items()}
-        z0, size = None, None
-        if z_tracked is not None and method != "lsd":  # biplane synth: tracked with the mean scaled to the seeds
-            z0 = z_tracked
-        elif method != "lsd" and len(study.camera_names()) == 1:
-            z0, init, size = _size_from_seeds(study, bones, models, init)
-        start = {f: dict(p) for f, p in init.items()}
+        seeds_of_analyst = study_seeds(study, bones, "seed")
+        z0 = z_tracked if method != "lsd" else None  # biplane synth: tracked with the mean scaled to the seeds
         first_shape = {b: models[b].vertices(z_tracked[b] if z_tracked else np.zeros(models[b].n_params))
                        [:models[b].n_bone_vertices] for b in bones}
         left_out, history, timings = [], [], {}
+        size, start = None, init
         if method == "lsd":
             meshes, poses, lsd_frames = _lsd(study, bones, models, views, init)
             z = {}
             shape_frames = sorted(lsd_frames.values())
             timings = {"lsd": time.perf_counter() - t_start}
         else:
-            res = reconstruct_sequence(models, views, init, options=opts, callback=progress, cancel=cancel,
-                                       stage1=not imported, z0=z0, prior_at_start=z0 is not None)
-            if size is not None:
-                res = _rescale_rounds(study, bones, models, views, res, size, opts, progress, cancel)
+            res, size, start = solve(seeds_of_analyst, bones, models, views, init, options=opts, callback=progress,
+                                     cancel=cancel, stage1=not imported, z0=z0)
             meshes, poses, z = res.meshes, res.poses, res.z
             left_out, history, timings = res.left_out, res.history, res.timings
             shape_frames = res.shape_frames
@@ -706,7 +641,8 @@ def run_reconstruct(study_path, out, *, bones=("femur", "tibia"), method: str = 
                 "first_pass": _pose_error_summary(study, first_pass, bones, first_shape),
                 "final": _pose_error_summary(study, poses, bones, {b: meshes[b].vertices for b in bones}),
                 **({"scaled_start": _pose_error_summary(study, start, bones,
-                                                        {b: models[b].vertices(z0[b])[:nb[b]] for b in bones})}
+                                                        {b: models[b].vertices(np.array(size["bones"][b]["z0"]))[:nb[b]]
+                                                         for b in bones})}
                    if size is not None else {}),
                 "note": "first pass: the mean shape at the tracked poses; final: the reconstructed shape at its poses; "
                         "against the true mesh at the true pose: world RMS over corresponding vertices, the centroid's "

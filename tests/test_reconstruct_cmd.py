@@ -224,3 +224,28 @@ def test_a_missing_study_is_a_clear_error(tmp_path, capsys):
 def test_bench_shape_options_are_checked(argv, message, capsys):
     assert main(["bench", "shape", *argv, "--out", "unused.json"]) == 2
     assert message in capsys.readouterr().err
+
+
+@pytest.mark.network
+def test_reconstruct_study_single_plane_takes_the_size_from_the_seeds(tmp_path, synth_single, population):
+    """The viewer's path (sessions.reconstruction.reconstruct_study): a single-plane session study whose
+    accepted frames are the mean registered where its own size fits, with the analyst's seeds at the
+    true depth: the start shape is the mean scaled by the depth ratio, and it is stored."""
+    from recon.pose import Pose
+    from sessions.imports import create_study_from_folder
+    from sessions.reconstruction import reconstruct_study
+
+    study = create_study_from_folder(synth_single, tmp_path / "study", models="mean")
+    for b in ("femur", "tibia"):
+        truth = {f: study.pose(f, b, "reference").pose for f in (0, 2)}
+        study.save_poses(b, truth, "seed")
+        far = {f: Pose.from_rt(p.rotation, p.translation_mm * 1.25) for f, p in truth.items()}  # 25 % further away
+        study.save_poses(b, far, "optimised")
+        study.accept([0, 2], b)
+    out = reconstruct_study(study, method="pca", populations=population)
+    assert out.size is not None and set(out.size["bones"]) == {"femur", "tibia"}
+    for b in ("femur", "tibia"):
+        assert out.size["bones"][b]["scale"] == pytest.approx(0.8, rel=1e-6)
+        assert len(out.size["rounds"]) >= 1
+    assert out.frames == [0, 2] and set(out.shape_result_ids) == {"femur", "tibia"}
+    study.close()
