@@ -1019,9 +1019,10 @@ class CostWeights:
     edge: float = 1.0
     matched: float = 0.0
     collision: float = 1.0
+    image: float = 0.0
 
     def __post_init__(self):
-        for name in ("edge", "matched", "collision"):
+        for name in ("edge", "matched", "collision", "image"):
             v = float(getattr(self, name))
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"cost weight {name!r} must be a non-negative number, got {v}")
@@ -1141,6 +1142,7 @@ class FrameCost:
                 raise ValueError(f"give one centre per mesh: {len(self.centres)} for {len(self.meshes)} meshes")
         self.n_per_bone = 7 if self.fit_scale else 6
         self._mask_caches: dict = {}  # shared by with_truncation copies: same meshes and views
+        self.image_edges = None  # per view (points (M, 2), normals (M, 2)): see fix_image_edges
         self.n_params = self.n_per_bone * len(self.meshes)
         self.n_groups = len(self.meshes) * len(self.views)
 
@@ -1149,6 +1151,79 @@ class FrameCost:
         new.__dict__.update(self.__dict__)
         new.truncation_px = float(truncation_px)
         return new
+
+    def fix_image_edges(self, states: Sequence[BoneState], band_px: float = 10.0) -> list:
+        """Fix the image edge points of the ``image`` term: per view, the edge pixels (sub-pixel
+        positions and normals) within ``band_px`` of the projected outlines of every bone at
+        ``states`` -- Fregly's mask "around the edges of the bone model in its initial pose".
+        Sets (and returns) :attr:`image_edges`; copies made afterwards share it."""
+        sets = []
+        for v, ev in enumerate(self.views):
+            outline = []
+            for b, (mesh, state) in enumerate(zip(self.meshes, states)):
+                smp = contour_sample(mesh, state, ev.camera, self.spacing_px, contour=self.contour,
+                                     mask_cache=self._mask_caches.setdefault((b, v), {}))
+                if len(smp):
+                    uv, _ = project_with_jacobian(smp.points_model, state, self.centres[b], ev.camera)
+                    outline.append(uv[np.all(np.isfinite(uv), axis=1)])
+            pts = np.concatenate(outline) if outline else np.empty((0, 2))
+            e = ev.edge_subpixel_px if ev.edge_subpixel_px is not None else ev.edge_points_px
+            nrm = ev.edge_normals if ev.edge_normals is not None else np.zeros_like(e)
+            if len(pts) == 0 or len(e) == 0:
+                sets.append((np.empty((0, 2)), np.empty((0, 2))))
+                continue
+            lo, hi = pts.min(axis=0) - band_px, pts.max(axis=0) + band_px
+            cand = np.flatnonzero(np.all((e >= lo) & (e <= hi), axis=1))
+            d, _ = cKDTree(pts).query(e[cand], k=1, distance_upper_bound=band_px)
+            keep = cand[np.isfinite(d)]
+            sets.append((np.ascontiguousarray(e[keep], float), np.ascontiguousarray(nrm[keep], float)))
+        self.image_edges = sets
+        return sets
+
+    def _image_residuals(self, v: int, projected: list, jacobian: bool):
+        """The ``image`` term of view ``v``: each fixed image edge point's distance, along its own
+        normal, to the nearest projected outline point of any bone (``projected``: per bone
+        ``(uv, juv or None, outward)``), truncated at tau; with polarity, an outline point whose
+        outward direction disagrees with the edge's gradient does not explain it. Returns
+        ``[(bone, r, J or None)]`` (rows grouped by the bone that explains them)."""
+        tau = self.truncation_px
+        e, nrm = self.image_edges[v]
+        m = len(e)
+        if m == 0:
+            return []
+        norm = tau * math.sqrt(m * len(self.views))
+        owners, uvs, juvs, outs = [], [], [], []
+        for b, (uv, juv, outward) in enumerate(projected):
+            ok = np.all(np.isfinite(uv), axis=1)
+            owners.append(np.full(int(ok.sum()), b))
+            uvs.append(uv[ok])
+            outs.append(outward[ok])
+            if jacobian:
+                juvs.append(juv[ok])
+        r = np.full(m, 1.0 / math.sqrt(m * len(self.views)))
+        owner = np.zeros(m, np.int64)
+        jrows = np.zeros((m, self.n_per_bone)) if jacobian else None
+        if uvs and sum(len(u) for u in uvs):
+            uv = np.concatenate(uvs)
+            own = np.concatenate(owners)
+            out = np.concatenate(outs)
+            dist, j = cKDTree(uv).query(e, k=1, distance_upper_bound=tau)
+            hit = np.flatnonzero(np.isfinite(dist))
+            jj = j[hit]
+            sgn = np.einsum("ij,ij->i", uv[jj] - e[hit], nrm[hit])
+            good = np.abs(sgn) < tau
+            pol = self.polarity[v]
+            if pol != 0:
+                facing = pol * np.einsum("ij,ij->i", out[jj], nrm[hit])
+                good &= (facing >= 0.5) | np.all(out[jj] == 0.0, axis=1)
+            hit, jj, sgn = hit[good], jj[good], sgn[good]
+            r[hit] = sgn / norm
+            owner[hit] = own[jj]
+            if jacobian:
+                juv_all = np.concatenate(juvs)
+                jrows[hit] = np.einsum("ik,ikp->ip", nrm[hit], np.nan_to_num(juv_all[jj])) / norm
+        return [(b, r[owner == b], None if jrows is None else jrows[owner == b])
+                for b in range(len(projected)) if np.any(owner == b)]
 
     # -- parameters -------------------------------------------------------------------------
     def step(self, states: Sequence[BoneState], delta) -> list[BoneState]:
@@ -1211,6 +1286,7 @@ class FrameCost:
         n_points = {}
         k = self.n_per_bone
         edge_cost = match_cost = 0.0
+        projected = {}
         for (b, v), sample in points.items():
             pts = sample.points_model
             ev = self.views[v]
@@ -1221,6 +1297,7 @@ class FrameCost:
             if self.edge_offsets_px[b] != 0.0 and len(pts):
                 uv = uv - self.edge_offsets_px[b] * sample.outward_px
             juv = juv[:, :, :k] if jacobian else None
+            projected[b, v] = (uv, juv, sample.outward_px)
             group_norm = math.sqrt(n * self.n_groups)
             if w.edge > 0:
                 hidden = self._hidden(b, v, uv, ev) if len(pts) else None
@@ -1258,6 +1335,18 @@ class FrameCost:
             terms["edge"] = edge_cost
         if w.matched > 0:
             terms["matched"] = match_cost
+        if w.image > 0 and self.image_edges is not None:
+            sw = math.sqrt(w.image)
+            image_cost = 0.0
+            for v in range(len(self.views)):
+                per_bone = [projected.get((b, v), (np.empty((0, 2)), np.empty((0, 2, k)), np.empty((0, 2))))
+                            for b in range(len(self.meshes))]
+                for b, r, j in self._image_residuals(v, per_bone, jacobian):
+                    blocks_r.append(sw * r)
+                    image_cost += float(r @ r) * w.image
+                    if jacobian:
+                        blocks_j.append((b, sw * j))
+            terms["image"] = image_cost
         col_block = None
         if self.collision is not None:
             r, j = self.collision.residuals(states, self.centres, want_jacobian=jacobian)

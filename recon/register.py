@@ -114,7 +114,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -180,13 +180,32 @@ class RegistrationOptions:
     min_inlier_fraction : flag "poor_fit" when fewer contour samples end within the final
         truncation of an edge (per bone and view).
     collision_tolerance_mm : penetration allowed before the collision term acts.
-    depth_search_mm, depth_step_mm : two views: before the given start's first stage,
-        each bone is slid along camera 1's line of sight by up to +/- ``depth_search_mm`` and
-        put where the coarsest cost is lowest (0: no search). One view: the same search after
+    depth_search_mm, depth_step_mm, depth_search_truncation_px, depth_search_keep_start : two
+        views: before the given start's first stage, each bone is slid along camera 1's line
+        of sight by up to +/- ``depth_search_mm`` and put where the cost at
+        ``depth_search_truncation_px`` (None: the first, coarsest truncation) is lowest (0: no
+        search); with ``depth_search_keep_start`` the unsearched start runs as well and the
+        lower final cost wins. Measured (bench pose set 1 biplane, 30 frames, each bone
+        alone): searched at 60 px, tibia 7 gross failures (the slide preferred depths 15-25
+        mm off when the start's rotation was 3-4 deg off); at 10 px with the start kept,
+        femur 0 and tibia 0. One view: the same search after
         the in-plane stage when ``single_depth_search`` (there the slide changes only the size
         of the projection; it catches starts whose depth is tens of mm off, which the coarse
         LM stage otherwise follows further off along the flat depth valley: synthetic set 2,
         30 attenuated random-pose frames, 2 of the femur's 6 gross failures).
+    image_term, image_band_px : the ``image`` cost term (:class:`recon.costs.CostWeights`,
+        :meth:`recon.costs.FrameCost.fix_image_edges`): Fregly's direction, each image edge
+        point within ``image_band_px`` of the outlines at the initial pose to the nearest
+        projected outline point. Without it a model can shrink (move away from the source)
+        onto the inner edges of an attenuated bone -- the far condyle's outline, the tibial
+        plateau -- and leave the outer edges unexplained: the wrong minima of single-plane
+        registration were almost all such (z -10 to -90 mm). "single" (default): on with
+        weight 1 for one view (when ``weights.image`` is 0); "on"; "off". Measured
+        (``fluorokin bench pose``, single plane, 30 Fregly random-knee frames, both bones
+        together): set 2 femur gross 3 -> 0, tibia 1 -> 2; set 3 (flat) tibia rotation
+        precision 0.41/0.36/0.35 -> 0.26/0.12/0.10 deg; at 2-3x the time per frame. Off for
+        two views: there the second camera fixes the size, and on the real subject0 implants
+        the band's clutter pulled the femoral component 38 px off in camera 2.
     single_depth_search : see ``depth_search_mm`` (on by default; the tracking preset of
         :mod:`recon.track` turns it off, a neighbour's depth being the better guess).
     rotation_centre : "visible" (default): each bone turns (and scales) about the centroid of
@@ -251,6 +270,10 @@ class RegistrationOptions:
     depth_step_mm: float = 2.0
     single_depth_search: bool = True
     rotation_centre: str = "visible"
+    image_band_px: float = 10.0
+    image_term: str = "single"
+    depth_search_truncation_px: float | None = 10.0
+    depth_search_keep_start: bool = True
     cubic_directions: str = "hessian"
     cubic_noise_px2: float = 1.0
     cubic_passes: int = 3
@@ -263,6 +286,8 @@ class RegistrationOptions:
         if self.truncations_px is not None and (not self.truncations_px
                                                 or any(not (float(t) > 0) for t in self.truncations_px)):
             raise ValueError(f"truncations must be positive pixel distances, got {self.truncations_px}")
+        if self.image_term not in ("single", "on", "off"):
+            raise ValueError(f"unknown image_term {self.image_term!r} (single, on or off)")
         if self.rotation_centre not in ("visible", "centroid"):
             raise ValueError(f"unknown rotation_centre {self.rotation_centre!r} (visible or centroid)")
         if isinstance(self.starts, str) and self.starts not in ("auto", "single", "mirror", "grid64"):
@@ -806,10 +831,19 @@ def _depth_search(cost: FrameCost, states, camera, run: _Run, options) -> list:
 
 
 def _run_schedule(costs: dict, states, truncations, run: _Run, options, method: str, label: str,
-                  inplane_camera=None):
+                  inplane_camera=None, free=None):
+    """One start through the truncation schedule. ``free``: LM only, the bones (indices) it
+    may move, the others held (a restart of one bone of two should not trade the other bone's
+    fit for its own)."""
     converged = True
     lin = None
     stage_fn = {"lm": _lm_stage, "pattern": _pattern_stage, "cubic": _cubic_stage}[method]
+    if free is not None and method == "lm" and len(states) > 1:
+        k = costs[float(truncations[0])].n_per_bone
+        cols = [b * k + i for b in free for i in range(k)]
+        held = np.zeros((k * len(states), len(cols)))
+        held[cols, np.arange(len(cols))] = 1.0
+        stage_fn = lambda *a, **kw: _lm_stage(*a, basis=held, **kw)  # noqa: E731
     if inplane_camera is not None and method == "lm":
         tau = float(truncations[0])
         basis = _inplane_basis(costs[tau], states, inplane_camera)
@@ -897,6 +931,11 @@ def register_frame(
     truncations = tuple(float(t) for t in (options.truncations_px or (
         DEFAULT_TRUNCATIONS_PX if len(views) == 1 else (60.0, *DEFAULT_TRUNCATIONS_PX))))
     collision = None
+    weights = options.weights
+    if weights.image == 0 and (options.image_term == "on" or (options.image_term == "single" and len(views) == 1)):
+        weights = replace(weights, image=1.0)
+    elif options.image_term == "off":
+        weights = replace(weights, image=0.0)
     if len(mesh_list) == 2 and options.weights.collision > 0:
         collision = CollisionPenalty(mesh_list[0], mesh_list[1], tolerance_mm=options.collision_tolerance_mm)
     centres = [visible_centre(m, s, [v.camera for v in views])
@@ -908,19 +947,23 @@ def register_frame(
 
     def frame_cost(level: int, tau: float) -> FrameCost:
         f = float(1 << level)
-        return FrameCost(mesh_list, [evidence_level(v, level) for v in views], tau / f, weights=options.weights,
+        return FrameCost(mesh_list, [evidence_level(v, level) for v in views], tau / f, weights=weights,
                          spacing_px=options.spacing_px, fit_scale=options.fit_scale, collision=collision,
                          contour=options.contour, edge_offset_px=[o / f for o in offsets],
                          edge_model=options.edge_model, polarity=polarity,
                          occlusion=options.occlusion, outside_view=options.outside_view, centres=centres)
 
-    all_taus = sorted({float(t) for t in (*truncations, *options.refine_truncations_px)}, reverse=True)
+    all_taus = sorted({float(t) for t in (*truncations, *options.refine_truncations_px,
+                                          *(() if options.depth_search_truncation_px is None
+                                            else (options.depth_search_truncation_px,)))}, reverse=True)
     bases: dict = {}
     costs = {}
     for tau in all_taus:
         level = pyramid_level(tau, final_tau, options.pyramid_levels, min(v.camera.width for v in views))
         if level not in bases:
             bases[level] = frame_cost(level, tau)
+            if weights.image > 0:  # Fregly's mask: the image edges near the initial outlines
+                bases[level].fix_image_edges(states0, options.image_band_px / float(1 << level))
         costs[tau] = bases[level].with_truncation(tau / float(1 << level))
     if options.coarse_edge_model is not None:
         for tau in all_taus:
@@ -938,10 +981,11 @@ def register_frame(
     records: list[StartRecord] = []
     finals: list[tuple[Linearisation, bool]] = []
 
-    def attempt(label, start_states, schedule, method_=method, inplane=False):
+    def attempt(label, start_states, schedule, method_=method, inplane=False, free=None):
         cam = views[0].camera if (inplane and options.inplane_first and len(views) == 1) else None
         before = run.iterations
-        lin, conv = _run_schedule(costs, start_states, schedule, run, options, method_, label, inplane_camera=cam)
+        lin, conv = _run_schedule(costs, start_states, schedule, run, options, method_, label, inplane_camera=cam,
+                                  free=free)
         if float(schedule[-1]) != final_tau:
             lin = costs[final_tau].linearise(lin.states)
         records.append(StartRecord(label, run.poses(start_states), run.poses(lin.states), lin.cost,
@@ -967,7 +1011,17 @@ def register_frame(
     else:
         def attempt_full(label, states):
             if len(views) > 1 and options.depth_search_mm > 0:
-                states = _depth_search(costs[truncations[0]], states, views[0].camera, run, options)
+                tau = truncations[0] if options.depth_search_truncation_px is None else \
+                    float(options.depth_search_truncation_px)
+                searched = _depth_search(costs[tau], states, views[0].camera, run, options)
+                moved = any(np.linalg.norm(a.pose.translation_mm - b.pose.translation_mm) > 0.5 * options.depth_step_mm
+                            for a, b in zip(searched, states))
+                if moved and options.depth_search_keep_start:
+                    # the coarse slide can prefer a wrong depth when the start's rotation is a few
+                    # degrees off: the start as given runs too, the lower final cost wins
+                    attempt(label, states, truncations, inplane=True)
+                    label = f"{label}, depth searched"
+                states = searched
             attempt(label, states, truncations, inplane=True)
 
         attempt_full("given", states0)
@@ -987,14 +1041,14 @@ def register_frame(
                                               tilt_deg=options.tilt_deg, centre_model=centres[b]):
                     st = list(best_lin.states)
                     st[b] = s
-                    extra.append((f"{names[b]} {label}", st))
+                    extra.append((f"{names[b]} {label}", st, b))
         if want_mirror:
             for b in range(len(mesh_list)):
                 for label, s in mirror_states(mesh_list[b], best_lin.states[b], views[0].camera,
                                               max_angle_deg=options.mirror_max_deg, centre_model=centres[b]):
                     st = list(best_lin.states)
                     st[b] = s
-                    extra.append((f"{names[b]} {label}", st))
+                    extra.append((f"{names[b]} {label}", st, b))
         if not isinstance(starts, str) and int(starts) > 0:
             rng = np.random.default_rng(options.seed)
             for b in range(len(mesh_list)):
@@ -1002,9 +1056,9 @@ def register_frame(
                                                  mm=options.perturb_mm, rng=rng, centre_model=centres[b]):
                     st = list(states0)
                     st[b] = s
-                    extra.append((f"{names[b]} {label}", st))
-        for label, st in extra:
-            attempt(label, st, refine)
+                    extra.append((f"{names[b]} {label}", st, b))
+        for label, st, b in extra:
+            attempt(label, st, refine, free=[b])
 
     best = int(np.argmin([lin.cost for lin, _ in finals]))
     lin, converged = finals[best]

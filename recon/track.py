@@ -144,13 +144,15 @@ def tracking_options(**overrides):
     <= 0.7 mm, rotations median 0.9 / 1.3 deg, max 1.5 / 2.6 deg) in 80 % of its CPU time;
     dropping the in-plane stage as well is faster still but loses the tibia's rotation
     (max 3.3 deg) and flags five frames. No single-plane depth search (the neighbour's depth is
-    the best guess there is, and the search costs ~40 evaluations per bone). Frames whose result is flagged not_converged or
+    the best guess there is, and the search costs ~40 evaluations per bone) and no ``image``
+    term (it guards wide starts against shrinking onto inner edges, at 2-3x the time; a
+    neighbour's pose is not a wide start). Frames whose result is flagged not_converged or
     poor_fit are retried with :func:`fallback_options` by :func:`track_sequence`.
     ``overrides`` replace any field (e.g. ``method="pattern"``, ``starts="auto"``).
     """
     from .register import RegistrationOptions
 
-    base = dict(starts="single", truncations_px=(5.0,), single_depth_search=False)
+    base = dict(starts="single", truncations_px=(5.0,), single_depth_search=False, image_term="off")
     base.update(overrides)
     return RegistrationOptions(**base)
 

@@ -263,19 +263,21 @@ def _summary(records: list[dict]) -> dict:
     }
 
 
-def _calibrate_edge_offsets(subjects, cams, seed: int, images: int, say) -> dict:
+def _calibrate_edge_offsets(subjects, cams, seed: int, images: int, say, joint: bool = True) -> dict:
     """``edge_offset_px`` per modality and bone, calibrated on images (seeds) not used elsewhere.
 
     1. Geometry: the median offset of the image edges from the projected true outline
        (:func:`recon.accuracy.edge_offsets_px`, px, + inward).
     2. Registration: from the true poses (one start), the mean out-of-plane error with that
        offset and with 0.3 px more; the secant step to zero mean z error gives the bone's offset
-       (the outline points do not all weigh the same in the fit), checked once more.
+       (the outline points do not all weigh the same in the fit), checked once more. Registered
+       as the accuracy sets are (``joint``: both bones together, the other bone at the outline
+       median while one bone's offset is stepped).
     """
     from recon.accuracy import edge_offsets_px, pose_errors
     from recon.costs import frame_evidence
     from recon.pose import Pose
-    from recon.register import RegistrationOptions, register_frame
+    from recon.register import RegistrationOptions
 
     frames = _frames("random", subjects, cams[:1], images, seed + 1000)
     out = {}
@@ -293,19 +295,27 @@ def _calibrate_edge_offsets(subjects, cams, seed: int, images: int, say) -> dict
         geometric = float(np.median(allv))
 
         def mean_z(bone, offset):
-            opts = RegistrationOptions(edge_offset_px=float(offset), starts="single")
-            z = [pose_errors(register_frame(sub.models[bone], [ev], Pose(poses[bone]), options=opts).pose,
-                             poses[bone])[2] for sub, poses, ev in scenes]
+            offs = {b: geometric for b in BONES}
+            offs[bone] = float(offset)
+            opts = RegistrationOptions(edge_offset_px=offs, starts="single")
+            z = [pose_errors(_register_knee(sub.models, [ev], {b: Pose(poses[b]) for b in BONES}, opts,
+                                            joint)[bone][0].poses[bone], poses[bone])[2]
+                 for sub, poses, ev in scenes]
             return float(np.mean(z))
 
         fitted, steps = {}, {}
         for b in BONES:
-            o0, o1 = geometric, geometric + 0.3
-            z0, z1 = mean_z(b, o0), mean_z(b, o1)
-            o = o0 if abs(z1 - z0) < 1e-9 else o0 - z0 * (o1 - o0) / (z1 - z0)
-            o = round(float(np.clip(o, o0 - 1.0, o0 + 1.0)), 2)
-            steps[b] = {"offsets_px": [o0, o1, o], "mean_z_error_mm": [z0, z1, mean_z(b, o)]}
-            fitted[b] = o
+            tried = [(geometric, mean_z(b, geometric)), (geometric + 0.3, mean_z(b, geometric + 0.3))]
+            for _ in range(3):  # secant steps on the two latest points, until |mean z| < 0.2 mm
+                (o0, z0), (o1, z1) = tried[-2], tried[-1]
+                o = o1 if abs(z1 - z0) < 1e-9 else o1 - z1 * (o1 - o0) / (z1 - z0)
+                o = round(float(np.clip(o, geometric - 1.0, geometric + 1.0)), 2)
+                tried.append((o, mean_z(b, o)))
+                if abs(tried[-1][1]) < 0.2:
+                    break
+            best = min(tried, key=lambda t: abs(t[1]))
+            steps[b] = {"offsets_px": [t[0] for t in tried], "mean_z_error_mm": [t[1] for t in tried]}
+            fitted[b] = best[0]
         out[modality] = {
             "edge_offset_px": fitted,
             "outline_median_px": geometric,
@@ -316,7 +326,7 @@ def _calibrate_edge_offsets(subjects, cams, seed: int, images: int, say) -> dict
         }
         say(f"edge offset, {modality}: outline median {geometric:.2f} px; calibrated "
             + ", ".join(f"{b} {o:.2f} px (mean z {steps[b]['mean_z_error_mm'][0]:+.2f} -> "
-                        f"{steps[b]['mean_z_error_mm'][2]:+.2f} mm)" for b, o in fitted.items()))
+                        f"{min(steps[b]['mean_z_error_mm'], key=abs):+.2f} mm)" for b, o in fitted.items()))
     return out
 
 
@@ -662,7 +672,7 @@ def bench_pose(images: int = 30, *, sets=None, methods=None, views=None, runs: i
     subject_list = _load_subjects(subjects, populations)
     say(f"subjects {', '.join(str(s.index) for s in subject_list)}")
     cams_by_views = {v: fluoroscope_cameras(v) for v in views}
-    offsets = _calibrate_edge_offsets(subject_list, fluoroscope_cameras(1), seed, calibration_images, say)
+    offsets = _calibrate_edge_offsets(subject_list, fluoroscope_cameras(1), seed, calibration_images, say, joint)
 
     accuracy, raw, kept = {}, {}, {}
     for v in views:
@@ -790,7 +800,7 @@ def format_table(report: dict) -> str:
         lines.append(f"| {mod} | {c['outline_median_px']:.2f} | {c['p25_px']:.2f} | {c['p75_px']:.2f} | "
                      f"{c['per_bone_outline_median_px']['femur']:.2f} / {c['per_bone_outline_median_px']['tibia']:.2f} | "
                      f"{c['points']} | {c['edge_offset_px']['femur']:.2f}, {c['edge_offset_px']['tibia']:.2f} | "
-                     + "; ".join(f"{b} {r['mean_z_error_mm'][0]:+.2f} -> {r['mean_z_error_mm'][2]:+.2f} mm"
+                     + "; ".join(f"{b} {r['mean_z_error_mm'][0]:+.2f} -> {min(r['mean_z_error_mm'], key=abs):+.2f} mm"
                                  for b, r in rc.items()) + " |")
     lines += ["", "Calibration: the outline median is where the edges lie; registering the calibration images from "
                   "the truth with it and with 0.3 px more, the secant step to zero mean z error gives each bone's "

@@ -8,8 +8,10 @@ cameras; registration must recover the pose it was rendered at.
 from __future__ import annotations
 
 import threading
+from dataclasses import replace
 
 import cv2
+
 import numpy as np
 import pytest
 import trimesh
@@ -215,9 +217,45 @@ def test_methods_and_the_matched_term(scene, method):
     res = register_frame(block, views[0], start, options=opts)
     assert _px_err(views[0].camera, res.pose, TRUE_POSE, model_centre(block)) < 0.3
     assert _rot_err(res.pose, TRUE_POSE) < 1.0
-    if method == "lm":
-        assert set(res.terms) == {"edge", "matched"}
+    if method == "lm":  # one view: Fregly's image-to-model term is on by default (image_term="single")
+        assert set(res.terms) == {"edge", "matched", "image"}
         assert res.cost == pytest.approx(sum(res.terms.values()))
+    off = register_frame(block, views[0], start, options=replace(opts, image_term="off"))
+    assert "image" not in off.terms
+
+
+def test_image_term_penalises_a_model_that_shrinks_onto_part_of_the_edges(scene):
+    """The image-to-model term (Fregly's direction): fixed image edges near the initial outline,
+    each to the nearest projected outline point. At the true pose it is ~0; moved away from the
+    source (a smaller projection) the outer image edges go unexplained and it grows; its
+    Jacobian matches finite differences."""
+    block, views = scene
+    cost = FrameCost([block], views[:1], 5.0, edge_offset_px=0.0, weights=CostWeights(image=1.0), polarity=1)
+    truth = [BoneState(TRUE_POSE)]
+    edges = cost.fix_image_edges(truth, band_px=10.0)
+    assert len(edges) == 1 and len(edges[0][0]) > 100
+    at_truth = cost.linearise(truth).terms["image"]
+    away = cost.step(truth, [0, 0, 0, 0, 0, -15.0])  # 15 mm along -z of camera 1: away from the source
+    assert at_truth < 0.02
+    assert cost.linearise(away, jacobian=False).terms["image"] > 5 * at_truth + 0.01
+    # the term's Jacobian against central differences (the edge term weighted ~0, so that the
+    # rows compared are the image term's, fixed by the image edge set)
+    cost = FrameCost([block], views[:1], 5.0, edge_offset_px=0.0, weights=CostWeights(edge=1e-12, image=1.0),
+                     polarity=1)
+    cost.fix_image_edges(truth, band_px=10.0)
+    states = cost.step(truth, [0.004, -0.003, 0.002, 0.3, -0.2, 1.0])
+    lin = cost.linearise(states)
+    for i in range(6):
+        d = np.zeros(6)
+        d[i] = 1e-4 if i < 3 else 1e-3
+        # the outline samples frozen in the model (re-extracting them slides them along the outline)
+        plus = cost._evaluate(cost.step(states, d), lin.points, None, False).residuals
+        minus = cost._evaluate(cost.step(states, -d), lin.points, None, False).residuals
+        if len(plus) != len(lin.residuals) or len(minus) != len(plus):
+            continue  # the outline sample changed size: not comparable
+        fd = (plus - minus) / (2 * d[i])
+        big = np.abs(fd) > 1e-3  # rows that move (a nearest-point switch shows as a lone outlier)
+        assert np.median(np.abs(fd - lin.jacobian[:, i])[big]) < 0.05 * np.median(np.abs(fd[big])), i
 
 
 def test_matched_term_alone_converges(scene):

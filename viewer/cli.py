@@ -163,7 +163,7 @@ def cmd_bench(args) -> int:
         report = bench_pose.bench_pose(images=args.images, sets=args.sets, methods=args.methods, views=args.views,
                                        runs=args.runs, track_frames=args.track_frames, slow_images=args.slow_images,
                                        calibration_images=args.calibration_images, register=args.register,
-                                       independent_bones=args.independent_bones,
+                                       independent_bones=args.independent_bones, edge_bias=not args.no_edge_bias,
                                        echo=lambda text: print(text, file=sys.stderr, flush=True))
         table = bench_pose.format_table
     elif args.what == "energy":  # the scalar energies: hybrid (KPCA paper) vs DRR NCC vs edge (issue 3 item 1)
@@ -297,6 +297,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="pose: images per modality for the edge-offset calibration (default 10)")
     p.add_argument("--register", choices=("knee", "bones"), default="knee",
                    help="pose: register femur and tibia together (knee, default) or each alone (bones, Fregly's way)")
+    p.add_argument("--no-edge-bias", action="store_true",
+                   help="pose: skip the edge-bias before/after section (item 6)")
     p.add_argument("--independent-bones", action="store_true",
                    help="pose: random poses per bone (default: the knee moves as one rigid body, as Fregly's sets 2-3)")
     p.add_argument("--subjects", type=int, default=5, help="shape: held-out subjects in Table 1 (default 5)")
