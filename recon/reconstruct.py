@@ -21,8 +21,27 @@ sqrt(lambda)``), so ``|z|^2`` is the squared Mahalanobis distance from the mean 
 
 Stages (``ReconstructionOptions.strategy``)
 -------------------------------------------
-Stage 1 always registers every frame with the current shape (the mean at first) by
+The shape stage runs over at most ``max_shape_frames`` (30) frames, evenly spaced over the
+given ones (:func:`subsample_frames`); stage 1 (when asked for) and the outlier screen run on
+those, and every other frame is posed at the end with the final shape by
+:func:`recon.track.track_from_seeds` from the shape frames (anchors, spline predictor, the
+reconstruction's :meth:`ReconstructionOptions.tracking_options`): a 120-frame sequence costs
+about as much as a 30-frame one plus one tracking pass. Outlier frames (cost above
+``outlier_factor`` x the lower quartile) are re-registered from their nearest good
+neighbours, first with the quick tracking schedule, the full one (single plane: tilts and
+mirrors) only if still bad; those that stay bad are left out of the shape stage
+(``left_out``) and posed at the end like the others.
+
+Stage 1 registers every shape frame with the current shape (the mean at first) by
 :func:`recon.register.register_frame` (both bones jointly, LM with the default starts).
+
+Size in one view: a bone scaled by ``s`` about the X-ray source projects exactly as before, so
+a single-plane sequence cannot tell the size (only the population's size/shape correlation
+and the prior speak to it, and the prior pulls towards the mean size along that flat valley).
+:func:`source_scale` reads it from poses the analyst placed (seeds at the true depth) against
+the registered model's, :func:`scaled_start` turns it into a start shape with every pose moved
+along the valley, and ``prior_at_start=True`` centres the prior there
+(``sessions.reconstruction.solve`` does this for studies).
 
 ``"alternate"`` (the paper): then repeat {stage 2: the shape coefficients with every pose
 fixed, over all frames; stage 1 again from the previous poses (single start, fine
@@ -72,9 +91,14 @@ upper bounds; CPU times in brackets)
   onto fibula edges); single-plane femur 1.5 mm, tibia 1.5 mm with the extended frames (0-4,
   where the femur shaft lies along the image) left out as outliers.
 * Through ``fluorokin reconstruct`` (seed + tracking with the mean shape) the single-plane
-  results are much worse and vary with the registration code of the day (one 20-frame case:
-  femur 6.6 then 15.1 mm between two runs while recon/register.py changed underneath): the
-  mean-sized model tracks at the wrong depth and the extension frames go astray.
+  results used to be much worse (14.7 / 13.5 mm over 5 subjects): the mean-sized model tracks
+  at the depth that suits its own size (subject 26 is 21 % smaller than the mean: the mean
+  femur registers ~220 mm further from the source), and the joint LM does not slide the
+  whole way back along the valley. With the size from the seeds (``source_scale`` /
+  ``scaled_start``, prior at the start, re-checked): subject 26 single plane, 20 frames
+  femur 0.57 / tibia 0.70 mm, 60 frames 1.12 / 0.51 mm (was 9.9 / 11.9 mm at 20 frames with
+  the same first pass and no size), 120 frames 6.0 / 0.53 mm with 30 shape frames, 3.4 / 0.64
+  mm with 60 (the femur varies most; see ``fluorokin bench shape`` for Table 1).
 
 Viewer / API seam: ``reconstruct_sequence(models, views, init_poses, options=..., callback=...,
 cancel=...) -> ReconstructionResult`` -- models ``{bone: ShapeModel}``, views ``{frame:
@@ -425,6 +449,7 @@ class ReconstructionResult:
     left_out: list = field(default_factory=list)
     full_meshes: dict = field(default_factory=dict)
     shape_frames: list = field(default_factory=list)
+    unposed: list = field(default_factory=list)  # frames outside the shape stage whose final posing failed
 
 
 # ---------------------------------------------------------------------------------------------
@@ -541,6 +566,7 @@ class _Driver:
         self.best = None  # (z, poses) of the best so far
         self.rounds = 0
         self.left_out: list = []
+        self.unposed: list = []
 
     # -- bookkeeping ------------------------------------------------------------------------
     def result(self, z, poses, cost, terms, converged=False, cancelled=False) -> ReconstructionResult:
@@ -644,8 +670,11 @@ class _Driver:
                 if k == len(attempts) - 1 and costs[f] <= limit:
                     break
                 t = time.perf_counter()
-                res = register_frame(named, self.seq.views[f], {n: poses[g][n] for n in self.names}, options=opts,
-                                     cancel=self.cancel)
+                try:
+                    res = register_frame(named, self.seq.views[f], {n: poses[g][n] for n in self.names},
+                                         options=opts, cancel=self.cancel)
+                except ValueError:  # that start puts a bone out of view: try the next one
+                    continue
                 self.timings["screen"] = self.timings.get("screen", 0.0) + time.perf_counter() - t
                 c = self.seq.frame_cost(z, f, tau).linearise([_state(res.poses[n]) for n in self.names],
                                                              jacobian=False).cost
@@ -663,10 +692,11 @@ class _Driver:
         """Pose ``frames`` with the shape ``z``: tracked (:func:`recon.track.track_from_seeds`, the
         reconstruction's tracking options, full-schedule fallback) from the shape-stage frames as
         anchors, each started from the spline through them."""
-        from .track import fallback_options, track_from_seeds
+        from .track import TrackingError, fallback_options, track_from_seeds
 
         frames = sorted(frames)
         anchors = {f: dict(poses[f]) for f in self.seq.active}
+        spline = dict(anchors)  # the spline runs through the shape frames only
         if not frames or not anchors:
             return poses
         t = time.perf_counter()
@@ -681,16 +711,27 @@ class _Driver:
                 self.callback(replace(p, iteration=self.iterations, stage=f"final poses {p.stage}",
                                       shape_params={n: zi.copy() for n, zi in zip(self.names, self.seq.split(z))}))
 
-        try:
-            done = track_from_seeds(named, lambda f: self.seq.views[f], frames, anchors, options=opts,
-                                    fallback=fallback_options(opts), callback=relay, cancel=self.cancel,
-                                    predict="spline" if len(anchors) >= 2 else "previous")
-        except Cancelled as exc:
-            partial = {f: dict(p) for f, p in poses.items()}
-            for f, r in (exc.partial or {}).items():
-                partial[f] = {n: r.poses[n] for n in self.names}
-            self.check(z, partial)
-            raise
+        done, failed, todo = {}, [], list(frames)
+        while todo:  # a frame that cannot be registered keeps its pose; tracking goes on without it
+            try:
+                done.update(track_from_seeds(named, lambda f: self.seq.views[f], todo, anchors, options=opts,
+                                             fallback=fallback_options(opts), callback=relay, cancel=self.cancel,
+                                             predict="spline" if len(anchors) >= 2 else "previous",
+                                             spline_seeds=spline))
+                todo = []
+            except Cancelled as exc:
+                partial = {f: dict(p) for f, p in poses.items()}
+                for f, r in {**done, **(exc.partial or {})}.items():
+                    partial[f] = {n: r.poses[n] for n in self.names}
+                self.check(z, partial)
+                raise
+            except TrackingError as exc:
+                done.update(exc.partial)
+                failed.append(exc.frame)
+                for f, r in exc.partial.items():  # finished frames start their neighbours
+                    anchors[f] = {n: r.poses[n] for n in self.names}
+                todo = [f for f in todo if f not in done and f not in failed]
+        self.unposed = sorted(failed)
         out = {f: dict(p) for f, p in poses.items()}
         for f, r in done.items():
             out[f] = {n: r.poses[n] for n in self.names}
@@ -895,6 +936,7 @@ def reconstruct_sequence(models: Mapping, views: Mapping, init_poses: Mapping, *
     res.flags = flags
     res.left_out = list(drv.left_out)
     res.shape_frames = list(drv.seq.active)
+    res.unposed = list(drv.unposed)
     return res
 
 

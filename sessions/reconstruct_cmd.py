@@ -4,16 +4,34 @@
 
     fluorokin reconstruct STUDY --bones femur,tibia --method kpca|pca|lsd --out DIR
         [--strategy joint|alternate] [--shape-optimiser gn|pattern] [--components K] [--sigma MM]
-        [--frames RANGES] [--accept-all] [--progress]
+        [--frames RANGES] [--accept-all] [--shape-frames N] [--seeds N] [--progress]
 
 STUDY is a session study (``study.sqlite``; only its ACCEPTED frames feed the
 reconstruction, each from its accepted pose) or a ``fluorokin synth`` folder. A synth folder
-is imported into ``DIR/study`` with the population-mean models; frame 0 is seeded from the
-truth moved by a fixed 2 mm / 2 deg (standing in for the analyst's seed), the sequence is
-tracked with the mean shape (:func:`recon.track.track_sequence`, which is stage 1's first
-pass) and every tracked frame is accepted (who: ``fluorokin reconstruct``). ``--accept-all``
-makes a session study's frames with a current (optimised or seed) pose count as accepted
-too.
+is imported into ``DIR/study`` with the population-mean models and its first pass stands in
+for the analyst (:func:`_seed_and_track`): ``--seeds`` (6) evenly spaced frames get the truth
+moved by 2 mm / 2 deg in random directions as ``seed`` poses, each registered with the mean
+(biplane: with Zhang's scale factor; the median scale makes the tracked shape), then
+:func:`sessions.tracking.track_study` tracks the sequence from them with the tracking preset
+(one start, 5 px; spline predictor through the seeds; full-schedule fallback), frames flagged
+``pose_jump`` / ``cost_outlier`` / ``not_converged`` are left out and the rest accepted (who:
+``fluorokin reconstruct``). ``--accept-all`` makes a session study's frames with a current
+(optimised or seed) pose count as accepted too. Single plane (either kind of study): where
+the analyst's ``seed`` poses cover accepted frames, the bones' size comes from the ratio of
+their distances from the source (:func:`sessions.reconstruction.solve`; one view alone
+cannot tell it). ``--shape-frames`` (default 30, 0 = all) caps the frames of the shape stage;
+the others are posed afterwards with the final shape.
+
+Measured first pass (subject 26, 640x480 deep knee bend, before: one seed at frame 0 and
+every frame registered with the full multi-start schedule): a 120-frame single-plane
+reconstruction took 2667 s (1831 s of it tracking); now 165 s in all, about 60 s of it
+evidence + seeds + tracking (2 cores shared with another run: upper bounds). From seeds the
+mean's poses are good in-plane (femur centroid 0.5-4 mm) but sit ~220 mm too deep (the mean
+is 21 % larger than that subject); the size step brings the final world placement to 8-20 mm
+depth, 0.5-2 mm in-plane.
+
+A SIGTERM stops the command like Ctrl-C (exit 130): the staging folder is removed, nothing of
+DIR is written.
 
 Methods: ``pca`` (linear PCA, ``--components`` modes, default 10) and ``kpca`` (Gaussian kernel
 PCA, ``--sigma`` mm, default 200, the best width measured on this population; pre-image by
@@ -353,27 +371,47 @@ def _seed_and_track(study, truth, bones, models, progress, cancel, *, n_seeds: i
         study.save_poses(b, {f: p[b] for f, p in analyst.items()}, "seed",
                          source="fluorokin reconstruct: truth moved 2 mm / 2 deg (the analyst's seed)", who=WHO)
     t_seeds = time.perf_counter() - t0 - t_evidence
-    run = track_study(study, bones=bones, seeds=seeds, predict="spline" if len(seeds) >= 2 else "previous",
-                      options=options.tracking_options(), meshes=scaled,
-                      evidence=lambda cam, f: (views[f][cams.index(cam)], False), who=WHO,
-                      source="fluorokin reconstruct tracking (mean shape scaled to the seeds)", callback=progress,
-                      cancel=cancel)
-    if run.cancelled:
-        raise Cancelled("reconstruction cancelled while tracking", None)
     from recon.track import MIN_FRAMES_FOR_STATISTICS
 
-    leave_out = set(LEAVE_OUT_FLAGS) if len(run.results) >= MIN_FRAMES_FOR_STATISTICS else {"not_converged"}
-    flagged = {f: sorted(set(run.review_flags(f)) & leave_out) for f in run.results if f not in seeds}
+    from .store import StudyError
+
+    # a frame that cannot be registered (a bone out of view at its start) is left out; tracking goes
+    # on around it, the frames finished so far as anchors
+    results, review, failed, todo, t_track = {}, {}, [], list(frames), 0.0
+    while todo:
+        anchors = {**{f: {b: r.poses[b] for b in bones} for f, r in results.items()}, **seeds}
+        try:
+            run = track_study(study, bones=bones, frames=todo, seeds=anchors, spline_seeds=seeds,
+                              predict="spline" if len(seeds) >= 2 else "previous",
+                              options=options.tracking_options(), meshes=scaled,
+                              evidence=lambda cam, f: (views[f][cams.index(cam)], False), who=WHO,
+                              source="fluorokin reconstruct tracking (mean shape scaled to the seeds)",
+                              callback=progress, cancel=cancel)
+        except StudyError as exc:
+            run = getattr(exc, "run", None)
+            if run is None or run.error_frame is None:
+                raise
+            failed.append(run.error_frame)
+        results.update(run.results)
+        review.update({f: run.review_flags(f) for f in run.results})
+        t_track += run.seconds
+        if run.cancelled:
+            raise Cancelled("reconstruction cancelled while tracking", None)
+        todo = [f for f in todo if f not in results and f not in failed]
+    leave_out = set(LEAVE_OUT_FLAGS) if len(results) >= MIN_FRAMES_FOR_STATISTICS else {"not_converged"}
+    flagged = {f: sorted(set(review[f]) & leave_out) for f in results if f not in seeds}
     flagged = {f: v for f, v in flagged.items() if v}
-    good = [f for f in sorted(run.results) if f not in flagged]
-    kept_flagged = len(good) < len(run.results) / 2  # most frames flagged: a sequence-wide problem, keep them all
+    good = [f for f in sorted(results) if f not in flagged]
+    kept_flagged = len(good) < len(results) / 2  # most frames flagged: a sequence-wide problem, keep them all
     if kept_flagged:
-        good = sorted(run.results)
+        good = sorted(results)
+    if not good:
+        raise ValueError(f"{study.folder}: no frame could be tracked (frames {failed[:10]} could not be registered)")
     for b in bones:
         study.accept(good, b, who=WHO)
     info = {"seed_frames": sorted(seeds), "flagged": {str(f): v for f, v in sorted(flagged.items())},
-            "flagged_left_out": not kept_flagged, "fitted_scales": scales or None,
-            "seconds": {"evidence": t_evidence, "seeds": t_seeds, "track": run.seconds}}
+            "flagged_left_out": not kept_flagged, "fitted_scales": scales or None, "not_registered": sorted(failed),
+            "seconds": {"evidence": t_evidence, "seeds": t_seeds, "track": t_track}}
     return views, info, z0
 
 
@@ -611,7 +649,7 @@ def run_reconstruct(study_path, out, *, bones=("femur", "tibia"), method: str = 
         first_shape = {b: models[b].vertices(z_tracked[b] if z_tracked else np.zeros(models[b].n_params))
                        [:models[b].n_bone_vertices] for b in bones}
         left_out, history, timings = [], [], {}
-        size, start = None, init
+        size, start, unposed = None, init, []
         if method == "lsd":
             meshes, poses, lsd_frames = _lsd(study, bones, models, views, init)
             z = {}
@@ -623,6 +661,7 @@ def run_reconstruct(study_path, out, *, bones=("femur", "tibia"), method: str = 
             meshes, poses, z = res.meshes, res.poses, res.z
             left_out, history, timings = res.left_out, res.history, res.timings
             shape_frames = res.shape_frames
+            unposed = res.unposed
             lsd_frames = None
         timings = {**timings, "tracking": t_track}
 
@@ -630,7 +669,8 @@ def run_reconstruct(study_path, out, *, bones=("femur", "tibia"), method: str = 
         report = {"study": str(src), "method": method, "bones": {}, "frames": sorted(poses),
                   "frames_left_out": left_out, "frames_out_of_view": out_of_view, "views": len(study.camera_names()),
                   "strategy": strategy if method != "lsd" else None,
-                  "imported_synthetic": bool(imported), "history": history, "shape_frames": shape_frames}
+                  "imported_synthetic": bool(imported), "history": history, "shape_frames": shape_frames,
+                  "frames_not_reposed": unposed}
         if tracking is not None:
             report["tracking"] = tracking
         if size is not None:
