@@ -40,6 +40,8 @@ SHAPE_METHODS = ("pca", "kpca")
 #: Single plane: most re-checks of the size against the seeds, and the relative depth mismatch accepted.
 SIZE_ROUNDS = 2
 SIZE_TOL = 0.005
+#: ... and the largest re-scale trusted (beyond it the reconstruction lost the bone's depth, not its size).
+SIZE_MAX_STEP = 0.1
 
 
 @dataclass
@@ -149,7 +151,9 @@ def rescale_rounds(seeds, bones, models, views, res, size, opts, progress, cance
     (relative: the joint stage slides along the flat size/depth valley), the shape and every pose
     are scaled about the source once more (:func:`recon.reconstruct.scaled_start` from the current
     shape) and the reconstruction is run again from there (no stage 1, prior about the rescaled
-    shape); at most ``rounds`` times. Each check is recorded in ``size["rounds"]``."""
+    shape); at most ``rounds`` times, and not when some bone's factor is off by more than
+    :data:`SIZE_MAX_STEP` (that bone lost its depth; the check is marked ``rejected``). Each check is
+    recorded in ``size["rounds"]``."""
     from recon.reconstruct import reconstruct_sequence, scaled_start, source_scale
 
     seeds = {f: seeds[f] for f in size["seed_frames"] if f in res.poses and f in seeds}
@@ -158,6 +162,9 @@ def rescale_rounds(seeds, bones, models, views, res, size, opts, progress, cance
         scales = {b: source_scale([seeds[f][b] for f in seeds], [res.poses[f][b] for f in seeds]) for b in bones}
         size["rounds"].append({b: float(v) for b, v in scales.items()})
         if all(abs(v - 1.0) <= tol for v in scales.values()):
+            break
+        if any(abs(v - 1.0) > SIZE_MAX_STEP for v in scales.values()):  # a bone ran off along the depth
+            size["rounds"][-1]["rejected"] = True
             break
         z0, init = {}, {f: dict(p) for f, p in res.poses.items()}
         for b in bones:
