@@ -35,17 +35,29 @@ Caveat: the population's subjects are 10-mode PCA reconstructions, so linear PCA
 components rebuilds held-out subjects almost exactly (what remains is the rigid
 alignment's residue); the component sweep is the informative part.
 
-Measured Table 1 (``fluorokin bench shape --parts table1 --subjects 5 --frames 20 --views 1``
-and ``--views 2``, ``--track-frames 120``; 2 cores shared with other helpers' benchmarks, load
-average 7-14, so every time is an upper bound; 20 frames instead of 60 to fit the session)
+Measured Table 1 (``fluorokin bench shape --parts table1 --subjects 5 --frames 60 --views 1
+--track-frames 120`` and ``--views 2 --track-frames 0``, run side by side on the 2 cores with other
+helpers' benchmarks, load average 4-7: every time is an upper bound)
 --------------------------------------------------------------------------------------------
-* Single-plane, subjects 26/147/163/198/230: femur 15.1/13.6/19.8/10.9/13.8 mm (14.65 ± 3.29),
-  tibia 19.1/17.4/16.2/3.6/11.1 mm (13.47 ± 6.30); target 1.0 mm MISSED by more than 10x.
-  186-1463 s per run. The mean-shape tracking of 20 sparse frames (6 deg of flexion apart)
-  loses frames; the reconstruction cannot recover from wrong poses.
-* Biplane: only subject 26 finished (femur 3.91 mm, tibia 3.20 mm, 965 s); target 0.8 mm missed.
-* 120-frame two-bone single-plane run (subject 26): 2667 s wall (tracking 1831 s), target 180 s
-  MISSED by 15x on the loaded machine; femur 1.81 mm, tibia 9.77 mm (denser frames track better).
+Protocol: 6 analyst seeds (truth 2 mm / 2 deg off) per sequence, tracking with the tracking
+preset, single-plane size from the seeds' depths, biplane start = mean scaled by the seeds'
+fitted scale, shape stage over 30 of the 60 frames.
+
+* Single-plane, subjects 26/147/163/198/230: femur 1.31/0.87/1.93/2.28/4.54 mm (2.19 ± 1.43),
+  tibia 1.43/9.39/7.15/0.89/2.65 mm (4.30 ± 3.76); target 1.0 mm MISSED (femur by 2x, tibia by
+  4x; before this protocol 14.65 / 13.47 mm over 20-frame sequences). 136-472 s per run. The
+  tibia (with its fibula) fails on 147 and 163: its depth runs off in the joint stage (world
+  placement 320 / 34 mm off; the 10 % guard on the size re-check stops it growing, not the
+  drift). Femur first pass: in-plane 8-38 mm, ~220 mm too deep for the two subjects the mean
+  is ~25 % too large for: the size must come from the seeds.
+* Biplane: femur 1.04/1.40/1.92/2.37/3.69 mm (2.08 ± 1.03), tibia 2.05/2.70/1.24/0.47/1.27 mm
+  (1.54 ± 0.85); target 0.8 mm MISSED (by 2.6x / 1.9x; before: one subject, 3.91 / 3.20 mm).
+  256-576 s per run. First pass (scaled mean) world RMS 5-19 mm median, final 1-6 mm.
+* 120-frame two-bone single-plane run (subject 26): 130 s wall, target 180 s met (before
+  2667 s): tracking 35 s (evidence, 6 seeds, 120 frames), joint stage 5 s over 30 frames,
+  final posing of the other 82 frames 8 s, the rest model fitting, import and I/O. Its femur
+  is 7.30 mm (tibia 0.86): with 30 of 112 frames in the shape stage; measured separately on
+  the same sequence, 60 shape frames 3.39 / 0.64 mm (375 s loaded), 30 frames 6.02 / 0.53 mm.
 
 Measured (full run, ``loo_every=1``: 314 folds; 2 busy cores, 19 min)
 --------------------------------------------------------------------
