@@ -24,8 +24,8 @@ the others are posed afterwards with the final shape.
 
 Measured first pass (subject 26, 640x480 deep knee bend, before: one seed at frame 0 and
 every frame registered with the full multi-start schedule): a 120-frame single-plane
-reconstruction took 2667 s (1831 s of it tracking); now 165 s in all, about 60 s of it
-evidence + seeds + tracking (2 cores shared with another run: upper bounds). From seeds the
+reconstruction took 2667 s (1831 s of it tracking); now 130 s in all, 35 s of it evidence +
+seeds + tracking (``fluorokin bench shape``, 2 cores shared with other runs: upper bounds). From seeds the
 mean's poses are good in-plane (femur centroid 0.5-4 mm) but sit ~220 mm too deep (the mean
 is 21 % larger than that subject); the size step brings the final world placement to 8-20 mm
 depth, 0.5-2 mm in-plane.
