@@ -1014,12 +1014,18 @@ def register_frame(
                 tau = truncations[0] if options.depth_search_truncation_px is None else \
                     float(options.depth_search_truncation_px)
                 searched = _depth_search(costs[tau], states, views[0].camera, run, options)
-                moved = any(np.linalg.norm(a.pose.translation_mm - b.pose.translation_mm) > 0.5 * options.depth_step_mm
-                            for a, b in zip(searched, states))
-                if moved and options.depth_search_keep_start:
-                    # the coarse slide can prefer a wrong depth when the start's rotation is a few
-                    # degrees off: the start as given runs too, the lower final cost wins
+                moved = [np.linalg.norm(a.pose.translation_mm - b.pose.translation_mm) > 0.5 * options.depth_step_mm
+                         for a, b in zip(searched, states)]
+                if any(moved) and options.depth_search_keep_start:
+                    # the slide can prefer a wrong depth when the start's rotation is a few degrees
+                    # off: the start as given runs too (and, for two bones that both moved, each
+                    # bone's searched depth alone); the lowest final cost wins
                     attempt(label, states, truncations, inplane=True)
+                    if sum(moved) > 1:
+                        for b in range(len(states)):
+                            mixed = list(states)
+                            mixed[b] = searched[b]
+                            attempt(f"{label}, {names[b]} depth searched", mixed, truncations, inplane=True)
                     label = f"{label}, depth searched"
                 states = searched
             attempt(label, states, truncations, inplane=True)

@@ -127,6 +127,11 @@ FREGLY_TABLE2 = {
     },
 }
 
+#: Fregly's images per set ("approximately 30") and the two-sided 95 % Student t for 29 degrees of
+#: freedom: his bias estimates are known to +/- 2.045 SD / sqrt(30).
+FREGLY_IMAGES_PER_SET = 30
+FREGLY_T_CRIT = 2.045
+
 #: image set -> (motion, flat shading, description)
 SETS = {
     "1": ("dkb", False, "attenuated deep knee bend"),
@@ -582,10 +587,14 @@ def _targets(acc: dict, speed: dict | None, methods) -> list[dict]:
                     s = r["dofs"][dof]
                     if s["precision"] > fp:
                         worse.append(f"{dof} precision {s['precision']:.3g} > {fp:g}")
-                    if s["significant"] and abs(s["bias"]) > abs(fb):
-                        worse.append(f"{dof} bias {s['bias']:+.3g} (significant) vs {fb:+g}")
+                    # Fregly's own bias is known only to +/- t * SD / sqrt(30): a bias of ours inside
+                    # that band is not worse than his by any evidence his table holds
+                    bound = abs(fb) + FREGLY_T_CRIT * fp / math.sqrt(FREGLY_IMAGES_PER_SET)
+                    if s["significant"] and abs(s["bias"]) > bound:
+                        worse.append(f"{dof} bias {s['bias']:+.3g} (significant) vs {fb:+g} (bound {bound:.3g})")
                 rows.append(_target(f"{m}: set 3 single-plane {b} vs Fregly Table 2 set 3, every DOF",
-                                    "precision <= Fregly's; |bias| <= Fregly's or not significant",
+                                    "precision <= Fregly's; |bias| not significant, or within Fregly's "
+                                    "95 % interval of his bias (|b| + 2.045 SD / sqrt 30)",
                                     "all DOFs as good" if not worse else "; ".join(worse), not worse,
                                     f"n = {r['n']}, {r['gross']} gross"))
         for key, row in acc.items():

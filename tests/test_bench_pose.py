@@ -181,3 +181,14 @@ def test_bench_pose_bad_options_are_one_line_errors(capsys):
     assert "--images must be at least 2" in capsys.readouterr().err
     assert main(["bench", "pose", "--methods", "simplex"]) == 2
     assert "--methods" in capsys.readouterr().err
+
+
+def test_bench_out_must_be_a_file_name_checked_before_the_run(tmp_path, capsys):
+    """A folder (or a file in a missing folder) as --out is refused up front: a benchmark can run
+    for an hour, and its report must have somewhere to go."""
+    from viewer.cli import main
+
+    assert main(["bench", "pose", "--out", str(tmp_path)]) == 2
+    assert "give the report's file name" in capsys.readouterr().err
+    assert main(["bench", "pose", "--out", str(tmp_path / "missing" / "r.json")]) == 2
+    assert "give the report's file name" in capsys.readouterr().err

@@ -137,6 +137,10 @@ def cmd_bench(args) -> int:
         args.runs = 5 if args.what == "viewer" else 20
     if args.runs < 1:
         raise CommandError(f"--runs must be at least 1, got {args.runs}")
+    if args.out and (Path(args.out).is_dir() or not Path(args.out).resolve().parent.is_dir()):
+        # checked before the run: a benchmark can take an hour, and its report must have somewhere to go
+        raise CommandError(f"--out {args.out}: give the report's file name (e.g. bench-{args.what}.json) "
+                           "in an existing folder, not a folder")
 
     if args.what == "render":
         report, table = bench.bench_render(runs=args.runs), bench.format_table
