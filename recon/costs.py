@@ -1120,7 +1120,6 @@ class FrameCost:
         if not np.all(np.isfinite(offsets)):
             raise ValueError(f"edge offset must be a finite number of pixels, got {edge_offset_px}")
         self.edge_offsets_px = [float(o) for o in offsets]
-        self.edge_offset_px = self.edge_offsets_px[0] if len(set(self.edge_offsets_px)) == 1 else None
         if contour not in CONTOURS:
             raise ValueError(f"contour must be one of {CONTOURS}, got {contour!r}")
         self.contour = contour

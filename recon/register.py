@@ -286,6 +286,11 @@ class RegistrationOptions:
         if self.truncations_px is not None and (not self.truncations_px
                                                 or any(not (float(t) > 0) for t in self.truncations_px)):
             raise ValueError(f"truncations must be positive pixel distances, got {self.truncations_px}")
+        if not self.image_band_px > 0:
+            raise ValueError(f"image_band_px must be a positive pixel distance, got {self.image_band_px}")
+        if self.depth_search_truncation_px is not None and not float(self.depth_search_truncation_px) > 0:
+            raise ValueError("depth_search_truncation_px must be a positive pixel distance or None, "
+                             f"got {self.depth_search_truncation_px}")
         if self.image_term not in ("single", "on", "off"):
             raise ValueError(f"unknown image_term {self.image_term!r} (single, on or off)")
         if self.rotation_centre not in ("visible", "centroid"):
@@ -381,6 +386,11 @@ def _principal_axes(mesh: SurfaceMesh) -> np.ndarray:
     return cached
 
 
+def _turn_centre(mesh: SurfaceMesh, centre_model) -> np.ndarray:
+    """The model point a start generator turns about: ``centre_model``, or the vertex centroid."""
+    return model_centre(mesh) if centre_model is None else np.asarray(centre_model, float)
+
+
 def _with_rotation_about_centre(state: BoneState, centre_model, rotation_world: np.ndarray) -> BoneState:
     c = np.asarray(centre_model, float)
     c_world = state.pose.apply(c[None])[0]
@@ -400,10 +410,9 @@ def mirror_states(mesh: SurfaceMesh, state: BoneState, camera, *, max_angle_deg:
     optimiser. ``centre_model`` here and in the other start generators: the model point turned
     about (default the vertex centroid).
     """
-    c = model_centre(mesh) if centre_model is None else np.asarray(centre_model, float)
+    c = _turn_centre(mesh, centre_model)
     c_world = state.pose.apply(c[None])[0]
-    a = c_world - camera.source_position_mm
-    a /= np.linalg.norm(a)
+    a = _sight_axes(state, c, camera)[0]
     r = state.pose.rotation
     d = r.T @ a
     out = []
@@ -425,12 +434,8 @@ def tilted_states(mesh: SurfaceMesh, state: BoneState, camera, *, tilt_deg: floa
                   centre_model=None) -> list[tuple[str, BoneState]]:
     """Four out-of-plane tilts of ``state``: +/- ``tilt_deg`` about the two axes across the line
     of sight through the centroid (the DOFs single-plane registration resolves worst)."""
-    c = model_centre(mesh) if centre_model is None else np.asarray(centre_model, float)
-    a = state.pose.apply(c[None])[0] - camera.source_position_mm
-    a /= np.linalg.norm(a)
-    u1 = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
-    u1 /= np.linalg.norm(u1)
-    u2 = np.cross(a, u1)
+    c = _turn_centre(mesh, centre_model)
+    _a, u1, u2 = _sight_axes(state, c, camera)
     out = []
     for name, axis in (("u", u1), ("v", u2)):
         for sign in (1.0, -1.0):
@@ -444,7 +449,7 @@ def perturbed_states(mesh: SurfaceMesh, state: BoneState, n: int, *, deg: float,
                      rng: np.random.Generator, centre_model=None) -> list[tuple[str, BoneState]]:
     """``n`` random perturbations: rotations uniform in +/- ``deg`` about each camera axis through
     the centroid, centroid shifts uniform in +/- ``mm`` in x and y (and 5x that in z)."""
-    c = model_centre(mesh) if centre_model is None else np.asarray(centre_model, float)
+    c = _turn_centre(mesh, centre_model)
     out = []
     for i in range(n):
         rv = np.radians(rng.uniform(-deg, deg, 3))
@@ -459,7 +464,7 @@ def grid64_states(mesh: SurfaceMesh, state: BoneState, *, step_deg: float = 10.0
                   centre_model=None) -> list[tuple[str, BoneState]]:
     """Zhang's 64 starting rotations: offsets of (-1.5, -0.5, 0.5, 1.5) x ``step_deg`` about each
     camera axis through the centroid (rotation vectors), translation kept."""
-    c = model_centre(mesh) if centre_model is None else np.asarray(centre_model, float)
+    c = _turn_centre(mesh, centre_model)
     offsets = (np.arange(4) - 1.5) * step_deg
     out = []
     for ax in offsets:
@@ -814,8 +819,7 @@ def _depth_search(cost: FrameCost, states, camera, run: _Run, options) -> list:
     states = list(states)
     offsets = np.arange(-options.depth_search_mm, options.depth_search_mm + 1e-9, options.depth_step_mm)
     for b, (state, c) in enumerate(zip(states, cost.centres)):
-        a = state.pose.apply(np.asarray(c, float)[None])[0] - camera.source_position_mm
-        a /= np.linalg.norm(a)
+        a = _sight_axes(state, c, camera)[0]
         best = None
         for off in offsets:
             run.check()

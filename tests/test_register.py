@@ -387,6 +387,16 @@ def test_bad_input_is_refused_clearly(scene):
         register_frame(block, views[0], behind)
     with pytest.raises(ValueError, match="method"):
         RegistrationOptions(method="simplex")
+    with pytest.raises(ValueError, match="image_band_px"):
+        RegistrationOptions(image_band_px=0.0)
+    with pytest.raises(ValueError, match="depth_search_truncation_px"):
+        RegistrationOptions(depth_search_truncation_px=-5.0)
+    with pytest.raises(ValueError, match="image_term"):
+        RegistrationOptions(image_term="always")
+    with pytest.raises(ValueError, match="rotation_centre"):
+        RegistrationOptions(rotation_centre="origin")
+    with pytest.raises(ValueError, match="no offset for"):
+        register_frame(block, views[0], TRUE_POSE, options=RegistrationOptions(edge_offset_px={"femur": 1.0}))
 
 
 def test_a_poor_fit_is_flagged(scene):
