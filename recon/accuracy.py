@@ -32,7 +32,10 @@ Edge bias
 relative to the projected true outline, along the outline's outward normal: positive =
 the edge is *inside* the outline (attenuated bone edges: the steepest gradient of a rounded,
 blurred object lies inside its silhouette). Its median is the ``edge_offset_px`` of
-:class:`recon.register.RegistrationOptions` for that kind of image.
+:class:`recon.register.RegistrationOptions` for that kind of image. :func:`outline_edge_offsets`
+pools it over calibration frames (per bone and overall): ``fluorokin bench pose`` starts its
+calibration there, ``fluorokin bench shape`` uses the per-bone medians as the reconstruction's
+offsets (:class:`recon.reconstruct.ReconstructionOptions`).
 """
 
 from __future__ import annotations
@@ -49,7 +52,7 @@ from .pose import Pose
 
 __all__ = [
     "DOFS", "FLUOROSCOPIC_FROM_CAMERA", "pose_errors", "perturbed_pose", "one_sample_t_test", "bias_precision",
-    "edge_offsets_px",
+    "edge_offsets_px", "outline_edge_offsets",
 ]
 
 #: The six absolute pose parameters, in the order of :func:`pose_errors`.
@@ -167,3 +170,30 @@ def edge_offsets_px(mesh: SurfaceMesh, pose, evidence: FrameEvidence, *, spacing
     r, _ = edge_line_residuals(uv, None, evidence, tau, normaliser=1.0 / tau, outward=sample.outward_px,
                                polarity=polarity)
     return r[np.abs(r) < tau]
+
+
+def outline_edge_offsets(scenes, *, spacing_px: float = 2.0, max_distance_px: float = 3.0, polarity: int = 1) -> dict:
+    """The edge bias of a kind of image, pooled over calibration frames: per bone and overall.
+
+    ``scenes``: iterable of ``(meshes, poses, views)`` -- ``{bone: SurfaceMesh}`` at the true
+    ``{bone: Pose}`` (model -> camera 1) seen in ``views`` (one :class:`~recon.costs.FrameEvidence`
+    per camera, cameras relative to camera 1; each needs sub-pixel edges). Every bone's offsets in
+    every view (:func:`edge_offsets_px`) are collected. Returns ``{"per_bone_px": {bone: median},
+    "per_bone_points": {bone: n}, "median_px", "p25_px", "p75_px", "points", "frames"}`` (px,
+    positive inward; medians NaN for a bone with no matched outline point)."""
+    per_bone: dict = {}
+    n_frames = 0
+    for meshes, poses, views in scenes:
+        n_frames += 1
+        for b, mesh in meshes.items():
+            for ev in views:
+                per_bone.setdefault(b, []).append(edge_offsets_px(mesh, poses[b], ev, spacing_px=spacing_px,
+                                                                  max_distance_px=max_distance_px, polarity=polarity))
+    values = {b: (np.concatenate(v) if v else np.empty(0)) for b, v in per_bone.items()}
+    allv = np.concatenate(list(values.values())) if values else np.empty(0)
+    if len(allv) == 0:
+        raise ValueError("no image edge matched any true outline point: cannot calibrate the edge offset")
+    return {"per_bone_px": {b: float(np.median(v)) if len(v) else math.nan for b, v in values.items()},
+            "per_bone_points": {b: int(len(v)) for b, v in values.items()},
+            "median_px": float(np.median(allv)), "p25_px": float(np.percentile(allv, 25)),
+            "p75_px": float(np.percentile(allv, 75)), "points": int(len(allv)), "frames": n_frames}

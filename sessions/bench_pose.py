@@ -279,7 +279,7 @@ def _calibrate_edge_offsets(subjects, cams, seed: int, images: int, say, joint: 
        as the accuracy sets are (``joint``: both bones together, the other bone at the outline
        median while one bone's offset is stepped).
     """
-    from recon.accuracy import edge_offsets_px, pose_errors
+    from recon.accuracy import outline_edge_offsets, pose_errors
     from recon.costs import frame_evidence
     from recon.pose import Pose
     from recon.register import RegistrationOptions
@@ -287,17 +287,15 @@ def _calibrate_edge_offsets(subjects, cams, seed: int, images: int, say, joint: 
     frames = _frames("random", subjects, cams[:1], images, seed + 1000)
     out = {}
     for modality, flat in (("attenuated", False), ("flat", True)):
-        per_bone = {b: [] for b in BONES}
         scenes = []
         for k, (si, poses) in enumerate(frames):
             sub = subjects[si]
             img = sub.images(poses, cams[:1], flat, (seed + 1000, k))[0]
             ev = frame_evidence(img, cams[0])
             scenes.append((sub, poses, ev))
-            for b in BONES:
-                per_bone[b].append(edge_offsets_px(sub.models[b], Pose(poses[b]), ev))
-        allv = np.concatenate([np.concatenate(v) for v in per_bone.values()])
-        geometric = float(np.median(allv))
+        outline = outline_edge_offsets(({b: sub.models[b] for b in BONES}, {b: Pose(poses[b]) for b in BONES}, [ev])
+                                       for sub, poses, ev in scenes)
+        geometric = outline["median_px"]
 
         def mean_z(bone, offset):
             offs = {b: geometric for b in BONES}
@@ -324,9 +322,9 @@ def _calibrate_edge_offsets(subjects, cams, seed: int, images: int, say, joint: 
         out[modality] = {
             "edge_offset_px": fitted,
             "outline_median_px": geometric,
-            "p25_px": float(np.percentile(allv, 25)), "p75_px": float(np.percentile(allv, 75)),
-            "points": int(len(allv)), "images": len(frames),
-            "per_bone_outline_median_px": {b: float(np.median(np.concatenate(v))) for b, v in per_bone.items()},
+            "p25_px": outline["p25_px"], "p75_px": outline["p75_px"],
+            "points": outline["points"], "images": len(frames),
+            "per_bone_outline_median_px": outline["per_bone_px"],
             "registration_calibration": steps,
         }
         say(f"edge offset, {modality}: outline median {geometric:.2f} px; calibrated "
