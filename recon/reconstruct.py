@@ -354,10 +354,16 @@ class ReconstructionOptions:
     tol : relative cost decrease that ends a stage / the alternation.
     max_step_sd : largest change of any ``z`` per LM step.
     contour, edge_offset_px, polarity, spacing_px, collision_weight, collision_tolerance_mm :
-        the frame cost (see :class:`recon.costs.FrameCost`).
+        the frame cost (see :class:`recon.costs.FrameCost`). ``edge_offset_px``: one number (px,
+        positive inward) or a mapping ``bone -> px`` (a property of the modality and the bone:
+        ``fluorokin bench pose`` / :func:`recon.accuracy.calibrate_edge_offsets` measure it).
     max_shape_frames : most frames in the shape (joint / stage-2) stage, evenly spaced over the
         accepted ones (0: all); the other frames are posed afterwards with the final shape by
         :func:`recon.track.track_from_seeds` from the shape frames (anchors, spline predictor).
+    depth_anchor_sd_mm, depth_anchor_weight : the depth anchors of :func:`reconstruct_sequence`
+        (``depth_anchors``): a bone of an anchored frame costs ``weight * ((|p| - d) / sd)^2``
+        (frame-averaged like the edge term) for a distance ``|p|`` from the source off the
+        anchored ``d`` by ``|p| - d`` mm; 0 weight: no anchors.
     """
 
     strategy: str = "joint"
@@ -371,7 +377,7 @@ class ReconstructionOptions:
     tol: float = 1e-3
     max_step_sd: float = 2.0
     contour: str = "all"
-    edge_offset_px: float = 0.5
+    edge_offset_px: float | Mapping = 0.5
     polarity: int = 1
     spacing_px: float = 2.0
     collision_weight: float = 1.0
@@ -381,6 +387,8 @@ class ReconstructionOptions:
     outlier_min_cost: float = 0.08
     pattern_min_step_sd: float = 0.02
     max_shape_frames: int = 30
+    depth_anchor_sd_mm: float = 2.0
+    depth_anchor_weight: float = 1e-3
 
     def __post_init__(self):
         if self.strategy not in STRATEGIES:
@@ -395,6 +403,24 @@ class ReconstructionOptions:
             raise ValueError("truncations must be positive pixel distances")
         if int(self.max_shape_frames) < 0 or int(self.max_shape_frames) == 1:
             raise ValueError(f"max_shape_frames must be 0 (all) or at least 2, got {self.max_shape_frames}")
+        if not (self.depth_anchor_sd_mm > 0) or not (self.depth_anchor_weight >= 0):
+            raise ValueError(f"depth_anchor_sd_mm must be > 0 and depth_anchor_weight >= 0, got "
+                             f"{self.depth_anchor_sd_mm} and {self.depth_anchor_weight}")
+        offsets = self.edge_offset_px.values() if isinstance(self.edge_offset_px, Mapping) else [self.edge_offset_px]
+        if not all(isinstance(o, (int, float, np.floating)) and math.isfinite(o) for o in offsets):
+            raise ValueError(f"edge_offset_px must be a finite number of pixels or a mapping bone -> px, got "
+                             f"{self.edge_offset_px!r}")
+
+    def edge_offsets_for(self, names) -> list[float]:
+        """The edge offset (px) of each bone in ``names`` (a mapping must name every one)."""
+        value = self.edge_offset_px
+        if isinstance(value, Mapping):
+            missing = [n for n in names if n not in value]
+            if missing:
+                raise ValueError(f"edge_offset_px gives no offset for {', '.join(missing)} "
+                                 f"(has {', '.join(map(str, value))})")
+            return [float(value[n]) for n in names]
+        return [float(value)] * len(names)
 
     def _cost_settings(self) -> dict:
         return dict(contour=self.contour, edge_offset_px=self.edge_offset_px, polarity=self.polarity,
@@ -469,6 +495,8 @@ class _SequenceCost:
         self.weights = CostWeights(collision=options.collision_weight)
         self._mesh_cache: tuple | None = None
         self.prior_mean = np.zeros(self.n_shape)  # the prior's centre (standardised coefficients)
+        self.edge_offsets = options.edge_offsets_for(names)
+        self.anchors: dict = {}  # frame -> [(bone index, model point (3,), distance from the source mm)]
 
     def split(self, z):
         return [np.asarray(z[self.offsets[i]:self.offsets[i + 1]], float) for i in range(len(self.models))]
@@ -487,7 +515,7 @@ class _SequenceCost:
     def frame_cost(self, z, frame, tau):
         meshes, collision = self.meshes(z)
         return FrameCost(meshes, self.views[frame], tau, weights=self.weights, spacing_px=self.o.spacing_px,
-                         collision=collision, contour=self.o.contour, edge_offset_px=self.o.edge_offset_px,
+                         collision=collision, contour=self.o.contour, edge_offset_px=self.edge_offsets,
                          polarity=self.o.polarity)
 
     def evaluate(self, z, states: dict, tau: float, *, jacobian: bool, pose_jacobian: bool = False):
@@ -508,13 +536,46 @@ class _SequenceCost:
             total += lin.cost / nf
             for k, v in lin.terms.items():
                 terms[k] = terms.get(k, 0.0) + v / nf
+            ra, ja = self._anchor_rows(f, states[f], cost, jacobian)
+            if len(ra):
+                total += float(ra @ ra) / nf
+                terms["depth_anchor"] = terms.get("depth_anchor", 0.0) + float(ra @ ra) / nf
             if jacobian:
                 jz = self._shape_jacobian(lin, cost, jv, trees, meshes, collision)
-                blocks.append((lin.residuals * s, jz * s, lin.jacobian * s if pose_jacobian else None))
+                r, jp = lin.residuals, lin.jacobian
+                if len(ra):  # the anchors depend on the poses only
+                    r, jp = np.concatenate([r, ra]), np.vstack([jp, ja])
+                    jz = np.vstack([jz, np.zeros((len(ra), jz.shape[1]))])
+                blocks.append((r * s, jz * s, jp * s if pose_jacobian else None))
         dz = z - self.prior_mean
         prior = self.o.prior_weight * float(dz @ dz)
         terms["prior"] = prior
         return total + prior, terms, blocks
+
+    def _anchor_rows(self, frame, states, cost: FrameCost, jacobian: bool):
+        """Depth-anchor residuals of ``frame`` (:func:`reconstruct_sequence` ``depth_anchors``):
+        per anchored bone ``sqrt(w) (|p| - d) / sd`` with ``p`` the world position of the anchor's
+        model point (its distance from the X-ray source, camera 1's origin) and ``d`` the anchored
+        distance; the Jacobian in the pose-step parameters of :func:`recon.costs.apply_step` about
+        the frame cost's centres (rotation ``(p - c) x u``, translation ``u``, ``u = p / |p|``)."""
+        rows = self.anchors.get(frame)
+        if not rows:
+            return np.empty(0), None
+        k = cost.n_per_bone
+        scale = math.sqrt(float(self.o.depth_anchor_weight)) / float(self.o.depth_anchor_sd_mm)
+        r = np.empty(len(rows))
+        j = np.zeros((len(rows), k * len(self.names))) if jacobian else None
+        for i, (b, point, dist) in enumerate(rows):
+            pose = _state(states[self.names[b]]).pose
+            p = pose.apply(point[None])[0]
+            n = float(np.linalg.norm(p))
+            r[i] = scale * (n - dist)
+            if jacobian:
+                u = p / n
+                c = pose.apply(np.asarray(cost.centres[b], float)[None])[0]
+                j[i, b * k:b * k + 3] = scale * np.cross(p - c, u)
+                j[i, b * k + 3:b * k + 6] = scale * u
+        return r, j
 
     def _shape_jacobian(self, lin, cost: FrameCost, jv, trees, meshes, collision):
         """dr/dz (rows of ``lin``) by the chain rule through the pose Jacobian's translation columns."""
@@ -845,6 +906,10 @@ def _state(p) -> BoneState:
     return p if isinstance(p, BoneState) else BoneState(p)
 
 
+def _pose(p) -> Pose:
+    return p if isinstance(p, Pose) else Pose(np.asarray(p, float))
+
+
 def _limit_pose_step(dp, nb, max_rad=0.1, max_mm=40.0):
     dp = np.asarray(dp, float).copy()
     for b in range(nb):
@@ -860,7 +925,8 @@ def reconstruct_sequence(models: Mapping, views: Mapping, init_poses: Mapping, *
                          options: ReconstructionOptions | None = None, frames=None,
                          callback: ProgressCallback | None = None, cancel: CancelToken | None = None,
                          z0: Mapping | None = None, stage1: bool = True,
-                         prior_at_start: bool = False) -> ReconstructionResult:
+                         prior_at_start: bool = False, depth_anchors: Mapping | None = None,
+                         anchor_point_model=(0.0, 0.0, 0.0)) -> ReconstructionResult:
     """Reconstruct the shape of one or two bones and their pose in every frame (see the module notes).
 
     models : ``{bone: ShapeModel}`` (one or two bones; model frames).
@@ -874,6 +940,13 @@ def reconstruct_sequence(models: Mapping, views: Mapping, init_poses: Mapping, *
         size/depth valley).
     stage1 : run the first stage-1 pass (False: the initial poses are already registered with
         the starting shape).
+    depth_anchors : ``{frame: {bone: Pose}}`` poses whose depth is known (single plane: the
+        analyst's seeds, placed at the bone's true depth; one view cannot tell it). In the shape
+        stage each anchored bone's model point ``anchor_point_model`` (mm, model frame; default the
+        origin, the anatomical origin near the joint, as :func:`source_scale`) is held at the
+        anchor's distance from the source (:class:`ReconstructionOptions` ``depth_anchor_sd_mm``,
+        ``depth_anchor_weight``), so the shape cannot slide along the size/depth valley; anchored
+        frames join the shape frames.
     """
     options = options or ReconstructionOptions()
     names = list(models)
@@ -897,6 +970,14 @@ def reconstruct_sequence(models: Mapping, views: Mapping, init_poses: Mapping, *
         drv.seq.prior_mean = z.copy()
     flags = {}
     candidates = subsample_frames(frames, options.max_shape_frames)  # the rest is posed at the end
+    if depth_anchors and options.depth_anchor_weight > 0:
+        point = np.asarray(anchor_point_model, float).reshape(3)
+        for f, per in depth_anchors.items():
+            rows = [(i, point, float(np.linalg.norm(_pose(per[n]).apply(point[None])[0])))
+                    for i, n in enumerate(names) if n in per]
+            if int(f) in frames and rows:
+                drv.seq.anchors[int(f)] = rows
+        candidates = sorted(set(candidates) | set(drv.seq.anchors))
     if stage1:
         poses, flags = drv.stage1(z, poses, first=True, frames=candidates)
     poses = drv.screen(z, poses, frames=candidates)

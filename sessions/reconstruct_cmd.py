@@ -536,9 +536,12 @@ def _evaluation(rec_vertices, true_mesh, mean_vertices) -> dict:
     aligned = apply_transform(m, rec_vertices)
     mm = similarity_transform(mean_vertices, t)
     p2s = p2s_stats(aligned, t, true_mesh.faces)
+    size = (lambda v: float(np.sqrt(np.mean(np.sum((v - v.mean(axis=0)) ** 2, axis=1)))))
     return {"rms_mm": surface_rms(aligned, t), "mean_shape_rms_mm": surface_rms(apply_transform(mm, mean_vertices), t),
+            "size_ratio": size(np.asarray(rec_vertices, float)) / size(np.asarray(t, float)),
             "p2s_mm": {k: float(v) for k, v in p2s.items() if np.isscalar(v)},
-            "note": "eq. 19 over corresponding vertices after rigid superimposition (size kept)"}
+            "note": "eq. 19 over corresponding vertices after rigid superimposition (size kept); size_ratio: centroid "
+                    "size (RMS distance of the vertices from their centroid) of the reconstruction over the truth's"}
 
 
 def _pose_error_summary(study, poses, bones, vertices) -> dict:

@@ -143,7 +143,7 @@ def size_from_seeds(seeds, bones, models, init):
 
 
 def rescale_rounds(seeds, bones, models, views, res, size, opts, progress, cancel, rounds: int = SIZE_ROUNDS,
-                   tol: float = SIZE_TOL):
+                   tol: float = SIZE_TOL, anchors=None):
     """Single plane: re-check the size against the analyst's seeds with the reconstructed shape.
 
     The reconstruction's poses of the seed frames are compared with the analyst's
@@ -172,7 +172,7 @@ def rescale_rounds(seeds, bones, models, views, res, size, opts, progress, cance
             for f, pose in moved.items():
                 init[f][b] = pose
         res = reconstruct_sequence(models, views, init, options=opts, callback=progress, cancel=cancel,
-                                   stage1=False, z0=z0, prior_at_start=True)
+                                   stage1=False, z0=z0, prior_at_start=True, depth_anchors=anchors)
     return res
 
 
@@ -181,7 +181,9 @@ def solve(seeds, bones, models, views, init, *, options, callback=None, cancel=N
     """:func:`recon.reconstruct.reconstruct_sequence` of a study's frames with the single-plane size from the
     analyst's seeds (``seeds``: ``{frame: {bone: Pose}}``, the study's ``seed`` poses): single plane and no
     ``z0`` given, :func:`size_from_seeds` (which may find nothing to go by); with a size (``size`` info
-    given or found) the prior sits at the start shape and :func:`rescale_rounds` re-checks it. The one
+    given or found) the prior sits at the start shape, the seed frames are the shape stage's depth
+    anchors (``depth_anchors`` of :func:`recon.reconstruct.reconstruct_sequence`: the bones cannot
+    walk off along the size/depth valley there) and :func:`rescale_rounds` re-checks it. The one
     path of ``fluorokin reconstruct`` and :func:`reconstruct_study`. Returns ``(result, size info or None,
     the start poses)``."""
     from recon.reconstruct import reconstruct_sequence
@@ -189,10 +191,12 @@ def solve(seeds, bones, models, views, init, *, options, callback=None, cancel=N
     single = all(len(v) == 1 for v in views.values())
     if z0 is None and size is None and single and seeds:
         z0, init, size = size_from_seeds(seeds, bones, models, init)
+    anchors = {f: p for f, p in (seeds or {}).items() if f in init} if (single and size is not None) else None
     res = reconstruct_sequence(models, views, init, options=options, callback=callback, cancel=cancel, stage1=stage1,
-                               z0=z0, prior_at_start=z0 is not None)
+                               z0=z0, prior_at_start=z0 is not None, depth_anchors=anchors)
     if size is not None and single:
-        res = rescale_rounds(seeds, bones, models, views, res, size, options, callback, cancel)
+        size["depth_anchor_frames"] = sorted(anchors or {}) if options.depth_anchor_weight > 0 else []
+        res = rescale_rounds(seeds, bones, models, views, res, size, options, callback, cancel, anchors=anchors)
     return res, size, init
 
 
