@@ -10,7 +10,7 @@ frame), the per-frame poses, the shape coefficients, the cost history and timing
 
 Cost
 ----
-``cost(z, poses) = mean_f FrameCost_f(meshes(z), poses_f) + prior_weight * |z|^2``: the
+``cost(z, poses) = mean_f FrameCost_f(meshes(z), poses_f) + prior_weight / F * |z|^2`` (``F`` frames): the
 registration's edge term (:class:`recon.costs.FrameCost`: distance of the projected
 occluding contour to the sub-pixel image edges, truncated, with polarity and the
 edge-bias offset) averaged over the frames, femur and tibia together with the collision
@@ -346,10 +346,16 @@ class ReconstructionOptions:
     shape_optimiser : stage 2 of "alternate": "gn" (Gauss-Newton/LM) or "pattern".
     rounds : most stage-1/stage-2 rounds ("alternate"), or joint passes ("joint").
     registration : :class:`recon.register.RegistrationOptions` of the first stage-1 pass
-        (default: LM, default starts, internal contours too).
+        (default: LM, one start, the outline).
     refine_registration : stage-1 options of later rounds (default: single start, 10/5 px).
     truncations_px : coarse-to-fine truncations of the shape (and joint) stage.
-    prior_weight : weight of ``|z|^2`` against the frame-averaged edge cost.
+    prior_weight : weight of ``|z|^2`` against one frame's edge cost (the edge term is averaged
+        over the ``F`` shape frames, so the prior enters as ``prior_weight / F``: more frames,
+        more evidence, a weaker pull to the mean). Measured (held-out subject 230, 60-frame
+        biplane deep knee bend, started at the true shape and poses, calibrated edge offset):
+        the old 2e-4 without the ``/ F`` (6e-3 per frame) moved the femur from 0.07 mm to
+        2.25 mm, 2e-5 to 1.19 mm, 0 to 0.27 mm; the default 6e-5 (2e-6 at 30 frames) keeps
+        2-frame sequences posed (tests/test_reconstruct.py).
     max_iterations : LM iterations (pattern: polls) per truncation of the shape stage.
     tol : relative cost decrease that ends a stage / the alternation.
     max_step_sd : largest change of any ``z`` per LM step.
@@ -371,12 +377,12 @@ class ReconstructionOptions:
     rounds: int = 2
     registration: object = None
     refine_registration: object = None
-    truncations_px: tuple = (20.0, 10.0, 5.0)
-    prior_weight: float = 2e-4
+    truncations_px: tuple = (20.0, 10.0, 5.0, 3.0)
+    prior_weight: float = 6e-5
     max_iterations: int = 15
     tol: float = 1e-3
     max_step_sd: float = 2.0
-    contour: str = "all"
+    contour: str = "outer"
     edge_offset_px: float | Mapping = 0.5
     polarity: int = 1
     spacing_px: float = 2.0
@@ -498,6 +504,11 @@ class _SequenceCost:
         self.edge_offsets = options.edge_offsets_for(names)
         self.anchors: dict = {}  # frame -> [(bone index, model point (3,), distance from the source mm)]
 
+    @property
+    def prior_w(self) -> float:
+        """The prior's weight in the frame-averaged cost: ``prior_weight`` per frame over the frames."""
+        return float(self.o.prior_weight) / max(len(self.active), 1)
+
     def split(self, z):
         return [np.asarray(z[self.offsets[i]:self.offsets[i + 1]], float) for i in range(len(self.models))]
 
@@ -548,7 +559,7 @@ class _SequenceCost:
                     jz = np.vstack([jz, np.zeros((len(ra), jz.shape[1]))])
                 blocks.append((r * s, jz * s, jp * s if pose_jacobian else None))
         dz = z - self.prior_mean
-        prior = self.o.prior_weight * float(dz @ dz)
+        prior = self.prior_w * float(dz @ dz)
         terms["prior"] = prior
         return total + prior, terms, blocks
 
@@ -806,7 +817,7 @@ class _Driver:
         active = list(seq.active)
         states = {f: [BoneState(poses[f][n]) for n in self.names] for f in active}
         as_poses = (lambda st: {**poses, **{f: {n: s.pose for n, s in zip(self.names, st[f])} for f in active}})
-        w = self.o.prior_weight
+        w = seq.prior_w
         cost, terms, blocks = seq.evaluate(z, as_poses(states), tau, jacobian=True, pose_jacobian=with_poses)
         mu = 1e-3
         converged = False

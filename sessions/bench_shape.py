@@ -99,12 +99,17 @@ import numpy as np
 from .bench import _versions, results_table, time_ms, timing_stats
 
 __all__ = ["bench_shape_models", "shape_model_tables", "laplacian_table", "table1", "format_table", "place_bone",
+           "calibrate_edge_offsets",
            "TABLE1_TARGETS_MM", "TIMING_TARGET_S"]
 
 #: Table 1 targets (mean RMS, mm) per number of views, both bones (issue 4 item 6).
 TABLE1_TARGETS_MM = {1: 1.0, 2: 0.8}
 #: A 120-frame two-bone sequence is reconstructed within this (s, 2 cores).
 TIMING_TARGET_S = 180.0
+#: Table 1's edge-offset calibration sequence: frames and noise seed (its subject: the first held-out one
+#: not evaluated, else a training subject -- the calibration measures the images' edges, no shape model).
+CALIBRATION_FRAMES = 6
+CALIBRATION_SEED = 1000
 
 
 def place_bone(vertices, frame, rotation, position_mm) -> np.ndarray:
@@ -317,8 +322,42 @@ def _timings(populations: dict, runs: int) -> dict:
     return results
 
 
+def calibrate_edge_offsets(populations, workdir: Path, subject: int, views: int, *, frames: int = CALIBRATION_FRAMES,
+                           width: int = 640, height: int = 480, seed: int = CALIBRATION_SEED) -> dict:
+    """The reconstruction's ``edge_offset_px`` per bone for Table 1's images, from a calibration sequence
+    that is not evaluated: a ``fluorokin synth`` deep knee bend of ``subject`` (not one of Table 1's) with
+    ``views`` cameras and its own noise ``seed``, imported as ``fluorokin reconstruct`` imports one (the
+    same evidence); per bone the median offset of the image edges from the true outline at the true pose
+    over every frame and camera (:func:`recon.accuracy.outline_edge_offsets`; the tibia without its
+    fibula). Returns the pooled statistics with ``edge_offset_px`` = ``{bone: px}`` and the sequence used."""
+    from recon.accuracy import outline_edge_offsets
+
+    from .imports import create_study_from_folder
+    from .models import load_mesh
+    from .reconstruct_cmd import _evidence
+    from .synth_study import write_synth_study
+
+    synth = write_synth_study(workdir / f"calibration_s{subject}_v{views}", subject=int(subject), motion="dkb",
+                              frames=int(frames), views=int(views), seed=int(seed), width=width, height=height,
+                              populations=populations)
+    study = create_study_from_folder(synth, workdir / f"calibration_s{subject}_v{views}.study", user="fluorokin bench",
+                                     models="mean")
+    try:
+        fs = list(range(study.n_frames))
+        views_of = _evidence(study, fs)
+        meshes = {b: load_mesh(synth / "models" / f"{b}.ply") for b in ("femur", "tibia")}
+        scenes = [(meshes, {b: study.pose(f, b, "reference").pose for b in meshes}, views_of[f]) for f in fs]
+        stats = outline_edge_offsets(scenes)
+    finally:
+        study.close()
+        shutil.rmtree(synth, ignore_errors=True)
+        shutil.rmtree(workdir / f"calibration_s{subject}_v{views}.study", ignore_errors=True)
+    return {**stats, "edge_offset_px": {b: round(v, 3) for b, v in stats["per_bone_px"].items()},
+            "subject": int(subject), "views": int(views), "frames": int(frames), "seed": int(seed)}
+
+
 def _reconstruct_case(populations, workdir: Path, subject: int, frames: int, views: int, method: str,
-                      width: int, height: int) -> dict:
+                      width: int, height: int, options=None) -> dict:
     from .reconstruct_cmd import run_reconstruct
     from .synth_study import write_synth_study
 
@@ -327,7 +366,7 @@ def _reconstruct_case(populations, workdir: Path, subject: int, frames: int, vie
                               populations=populations)
     t = time.perf_counter()
     rep = run_reconstruct(synth, workdir / f"out_s{subject}_v{views}_f{frames}", method=method,
-                          populations=populations)
+                          populations=populations, options=options)
     seconds = time.perf_counter() - t
     row = {"subject": int(subject), "views": int(views), "frames": int(frames), "seconds": seconds,
            "timings_s": rep["timings_s"], "frames_used": len(rep["frames"]),
@@ -340,7 +379,7 @@ def _reconstruct_case(populations, workdir: Path, subject: int, frames: int, vie
     size = rep.get("size_from_seeds") or {}
     for b, e in rep["bones"].items():
         ev = e["evaluation"]
-        row[b] = {"rms_mm": ev["rms_mm"], "mean_shape_rms_mm": ev["mean_shape_rms_mm"],
+        row[b] = {"rms_mm": ev["rms_mm"], "mean_shape_rms_mm": ev["mean_shape_rms_mm"], "size_ratio": ev["size_ratio"],
                   "p2s_mean_mm": ev["p2s_mm"]["mean"], "p2s_max_mm": ev["p2s_mm"]["max"]}
         for stage in ("first_pass", "final"):  # the placed bone against the truth, per frame
             st = (pe.get(stage) or {}).get(b)
@@ -356,9 +395,16 @@ def _reconstruct_case(populations, workdir: Path, subject: int, frames: int, vie
 
 
 def table1(populations: dict, subjects, *, frames: int = 60, views=(1, 2), method: str = "pca", width: int = 640,
-           height: int = 480, timing_frames: int = 120, echo=None) -> dict:
-    """The paper's Table 1 over synthetic deep knee bends of held-out subjects (see the module notes)."""
+           height: int = 480, timing_frames: int = 120, echo=None, calibration_subject: int | None = None,
+           edge_offset_px=None) -> dict:
+    """The paper's Table 1 over synthetic deep knee bends of held-out subjects (see the module notes).
+
+    Before each view count's runs, the images' edge offset per bone is calibrated on a sequence of
+    ``calibration_subject`` (not evaluated; :func:`calibrate_edge_offsets`) and every reconstruction of that
+    view count uses it (``edge_offset_px`` given: that instead, no calibration)."""
     import tempfile
+
+    from recon.reconstruct import ReconstructionOptions
 
     say = echo or (lambda text: None)
     out = {"method": method, "frames": int(frames), "image_size": [int(width), int(height)],
@@ -369,10 +415,25 @@ def table1(populations: dict, subjects, *, frames: int = 60, views=(1, 2), metho
                     "the seeds' fitted scale factor)")}
     with tempfile.TemporaryDirectory(prefix="fluorokin-table1-") as tmp:
         work = Path(tmp)
+        out["edge_offset_calibration"] = {}
+        options = {}
+        for v in sorted({*views, *((1,) if timing_frames else ())}):
+            if edge_offset_px is None:
+                if calibration_subject is None or int(calibration_subject) in {int(s) for s in subjects}:
+                    raise ValueError("Table 1's edge-offset calibration needs a subject that is not evaluated")
+                cal = calibrate_edge_offsets(populations, work, int(calibration_subject), int(v), width=width,
+                                             height=height)
+                say(f"table 1: {v} view(s) edge offset calibrated on subject {calibration_subject}: "
+                    + ", ".join(f"{b} {o:.2f} px" for b, o in cal["edge_offset_px"].items()))
+            else:
+                cal = {"edge_offset_px": edge_offset_px, "given": True}
+            out["edge_offset_calibration"][str(v)] = cal
+            options[v] = ReconstructionOptions(edge_offset_px=cal["edge_offset_px"])
         for v in views:
             rows = []
             for s in subjects:
-                row = _reconstruct_case(populations, work, int(s), int(frames), int(v), method, width, height)
+                row = _reconstruct_case(populations, work, int(s), int(frames), int(v), method, width, height,
+                                        options=options[int(v)])
                 say(f"table 1: {v} view(s) subject {s}: femur {row['femur']['rms_mm']:.2f} mm, tibia "
                     f"{row['tibia']['rms_mm']:.2f} mm, {row['seconds']:.0f} s")
                 rows.append(row)
@@ -384,7 +445,8 @@ def table1(populations: dict, subjects, *, frames: int = 60, views=(1, 2), metho
             summary["seconds_mean"] = float(np.mean([row["seconds"] for row in rows]))
             out["views"][str(v)] = {"rows": rows, "summary": summary}
         if timing_frames:
-            row = _reconstruct_case(populations, work, int(subjects[0]), int(timing_frames), 1, method, width, height)
+            row = _reconstruct_case(populations, work, int(subjects[0]), int(timing_frames), 1, method, width, height,
+                                    options=options[1])
             say(f"table 1: {timing_frames}-frame two-bone single-plane run: {row['seconds']:.0f} s")
             out["timing_run"] = row
     return out
@@ -435,7 +497,8 @@ def bench_shape_models(runs: int = 5, loo_every: int = 10, bones=("femur", "tibi
         if not 1 <= n <= len(split.test):
             raise ValueError(f"--subjects must be in 1..{len(split.test)} (the held-out subjects), got {n}")
         t1 = table1(populations, split.test[:n], frames=int(table1_frames), views=tuple(table1_views),
-                    timing_frames=int(timing_frames), echo=echo)
+                    timing_frames=int(timing_frames), echo=echo,
+                    calibration_subject=int(split.test[n] if n < len(split.test) else split.train[0]))
         for v, block in t1["views"].items():
             results[f"reconstruct_{t1['frames']}f_{v}v"] = timing_stats(
                 np.array([r["seconds"] * 1000.0 for r in block["rows"]]), None)
@@ -509,7 +572,14 @@ def format_table(report: dict) -> str:
     if t1:
         lines += ["", f"== Table 1: {t1['method']} reconstruction of held-out subjects, {t1['frames']}-frame deep "
                       f"knee bends, {t1['image_size'][0]}x{t1['image_size'][1]}",
-                  f"   {t1['note']}", ""]
+                  f"   {t1['note']}"]
+        for v, cal in (t1.get("edge_offset_calibration") or {}).items():
+            where = ("given" if cal.get("given") else
+                     f"calibrated on subject {cal['subject']} ({cal['frames']} frames, not evaluated; outline median "
+                     f"{cal['median_px']:.2f} px, IQR {cal['p25_px']:.2f}-{cal['p75_px']:.2f})")
+            lines.append(f"   edge offset, {v} view(s): " + ", ".join(f"{b} {o:.2f} px" for b, o in
+                                                                    cal["edge_offset_px"].items()) + f" ({where})")
+        lines.append("")
         views = sorted(t1["views"])
         head = "| subject |" + "".join(f" femur {v}-plane mm | tibia {v}-plane mm | s |" for v in
                                        [("single" if v == "1" else "bi") for v in views])
@@ -532,9 +602,10 @@ def format_table(report: dict) -> str:
             ok = "met" if sm["femur"]["meets_target"] and sm["tibia"]["meets_target"] else "MISSED"
             lines.append(f"target {v} view(s): mean <= {target} mm per bone: {ok}")
         lines += ["", "first pass (mean shape; biplane: scaled by the seeds' fitted scale) and final reconstruction, "
-                      "placed bone vs truth, world RMS mm median / max over the frames (no superimposition):", "",
-                  "| views | subject | femur first pass | femur final | tibia first pass | tibia final | left out |",
-                  "|---|---|---|---|---|---|---|"]
+                      "placed bone vs truth, world RMS mm median / max over the frames (no superimposition); size: centroid "
+                  "size of the reconstruction over the truth's:", "",
+                  "| views | subject | femur first pass | femur final | tibia first pass | tibia final | left out | "
+                  "size femur / tibia |", "|---|---|---|---|---|---|---|---|"]
         for v in views:
             for r in t1["views"][v]["rows"]:
                 def cell(b, stage, r=r):
@@ -542,7 +613,9 @@ def format_table(report: dict) -> str:
                     return f"{e['world_rms_mm_median']:.1f} / {e['world_rms_mm_max']:.1f}" if e else "-"
                 lines.append(f"| {v} | {r['subject']} | {cell('femur', 'first_pass')} | {cell('femur', 'final')} | "
                              f"{cell('tibia', 'first_pass')} | {cell('tibia', 'final')} | "
-                             f"{len(r.get('tracking_flagged_left_out') or [])} |")
+                             f"{len(r.get('tracking_flagged_left_out') or [])} | "
+                             + " / ".join(f"{r[b]['size_ratio']:.3f}" if "size_ratio" in r[b] else "-"
+                                          for b in ("femur", "tibia")) + " |")
         if t1.get("timing_run"):
             tr = t1["timing_run"]
             lines.append(f"{tr['frames']}-frame two-bone single-plane run (subject {tr['subject']}): {tr['seconds']:.0f} s "

@@ -4,7 +4,8 @@
 
     fluorokin reconstruct STUDY --bones femur,tibia --method kpca|pca|lsd --out DIR
         [--strategy joint|alternate] [--shape-optimiser gn|pattern] [--components K] [--sigma MM]
-        [--frames RANGES] [--accept-all] [--shape-frames N] [--seeds N] [--progress]
+        [--frames RANGES] [--accept-all] [--shape-frames N] [--seeds N] [--edge-offset-px PX|BONE=PX,...]
+        [--progress]
 
 STUDY is a session study (``study.sqlite``; only its ACCEPTED frames feed the
 reconstruction, each from its accepted pose) or a ``fluorokin synth`` folder. A synth folder
@@ -20,7 +21,11 @@ moved by 2 mm / 2 deg in random directions as ``seed`` poses, each registered wi
 the analyst's ``seed`` poses cover accepted frames, the bones' size comes from the ratio of
 their distances from the source (:func:`sessions.reconstruction.solve`; one view alone
 cannot tell it). ``--shape-frames`` (default 30, 0 = all) caps the frames of the shape stage;
-the others are posed afterwards with the final shape.
+the others are posed afterwards with the final shape. ``--edge-offset-px`` is the images' edge
+bias (px inward, one number or ``femur=X,tibia=Y``; :class:`recon.reconstruct.ReconstructionOptions`
+``edge_offset_px``): a property of the modality, calibrated by ``fluorokin bench pose`` and, for
+Table 1's attenuated synthetic images, by ``fluorokin bench shape`` (1.2-1.3 px; the default 0.5 px
+was measured on real implant frames).
 
 Measured first pass (subject 26, 640x480 deep knee bend, before: one seed at frame 0 and
 every frame registered with the full multi-start schedule): a 120-frame single-plane
@@ -121,8 +126,40 @@ def add_reconstruct_parser(subparsers) -> None:
                         "posed afterwards with the final shape")
     p.add_argument("--seeds", type=int, default=N_SEEDS,
                    help="synth folder: evenly spaced seeded frames the mean shape is tracked from (default %(default)s)")
+    p.add_argument("--edge-offset-px", dest="edge_offset_px", default=None,
+                   help="edge-bias correction of the images, px inward: one number or per bone, e.g. "
+                        "femur=1.25,tibia=1.25 (a property of the modality: `fluorokin bench pose` / `bench shape` "
+                        "calibrate it; default 0.5, measured on real implant frames)")
     p.add_argument("--progress", action="store_true", help="print progress on stderr")
     p.set_defaults(func=cmd_reconstruct)
+
+
+def parse_edge_offset(text: str, bones) -> float | dict:
+    """``--edge-offset-px``: ``"1.2"`` (every bone) or ``"femur=1.25,tibia=1.3"`` (every bone of ``bones``)."""
+    import math
+
+    def number(v, what):
+        try:
+            x = float(v)
+        except ValueError:
+            raise ValueError(f"--edge-offset-px: {what} {v!r} is not a number of pixels") from None
+        if not math.isfinite(x):
+            raise ValueError(f"--edge-offset-px: {what} must be finite, got {v!r}")
+        return x
+
+    text = str(text).strip()
+    if "=" not in text:
+        return number(text, "offset")
+    out = {}
+    for part in text.split(","):
+        name, eq, value = part.partition("=")
+        if not eq or not name.strip():
+            raise ValueError(f"--edge-offset-px: expected BONE=PX items separated by commas, got {part!r}")
+        out[name.strip()] = number(value.strip(), name.strip())
+    missing = [b for b in bones if b not in out]
+    if missing:
+        raise ValueError(f"--edge-offset-px gives no offset for {', '.join(missing)}")
+    return out
 
 
 class Terminated(KeyboardInterrupt):
@@ -161,11 +198,15 @@ def _sigterm_raises():
 def cmd_reconstruct(args) -> int:
     bones = [b.strip() for b in str(args.bones).split(",") if b.strip()]
     opts = None
+    extra = {}
     if args.shape_frames is not None:
+        extra["max_shape_frames"] = args.shape_frames
+    if getattr(args, "edge_offset_px", None) is not None:
+        extra["edge_offset_px"] = parse_edge_offset(args.edge_offset_px, bones)
+    if extra:
         from recon.reconstruct import ReconstructionOptions
 
-        opts = ReconstructionOptions(strategy=args.strategy, shape_optimiser=args.shape_optimiser,
-                                     max_shape_frames=args.shape_frames)
+        opts = ReconstructionOptions(strategy=args.strategy, shape_optimiser=args.shape_optimiser, **extra)
     with _sigterm_raises() as token:
         report = run_reconstruct(args.study, args.out, bones=bones, method=args.method, strategy=args.strategy,
                                  shape_optimiser=args.shape_optimiser, components=args.components,
@@ -673,6 +714,7 @@ def run_reconstruct(study_path, out, *, bones=("femur", "tibia"), method: str = 
                   "frames_left_out": left_out, "frames_out_of_view": out_of_view, "views": len(study.camera_names()),
                   "strategy": strategy if method != "lsd" else None,
                   "imported_synthetic": bool(imported), "history": history, "shape_frames": shape_frames,
+                  "edge_offset_px": opts.edge_offset_px,
                   "frames_not_reposed": unposed}
         if tracking is not None:
             report["tracking"] = tracking

@@ -249,3 +249,23 @@ def test_reconstruct_study_single_plane_takes_the_size_from_the_seeds(tmp_path, 
         assert len(out.size["rounds"]) >= 1
     assert out.frames == [0, 2] and set(out.shape_result_ids) == {"femur", "tibia"}
     study.close()
+
+
+@pytest.mark.network
+def test_edge_offset_flag_reaches_the_reconstruction(tmp_path, synth_single):
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(synth_single), "--out", str(out), "--seeds", "2", "--shape-frames", "2",
+                 "--edge-offset-px", "femur=1.25,tibia=1.3"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["edge_offset_px"] == {"femur": 1.25, "tibia": 1.3}
+
+
+@pytest.mark.parametrize("value, message", [
+    ("wide", "not a number"), ("femur=1.2", "no offset for tibia"), ("femur=1,=2", "BONE=PX"), ("nan", "finite"),
+])
+def test_a_bad_edge_offset_is_a_one_line_error_and_writes_nothing(tmp_path, value, message, capsys):
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(tmp_path / "nothing"), "--out", str(out), "--edge-offset-px", value]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "--edge-offset-px" in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
