@@ -1142,6 +1142,7 @@ class FrameCost:
         self.n_per_bone = 7 if self.fit_scale else 6
         self._mask_caches: dict = {}  # shared by with_truncation copies: same meshes and views
         self.image_edges = None  # per view (points (M, 2), normals (M, 2)): see fix_image_edges
+        self.edge_offset_fields: dict = {}  # (bone, view) -> (KD-tree of model points, px): fix_edge_offsets
         self.n_params = self.n_per_bone * len(self.meshes)
         self.n_groups = len(self.meshes) * len(self.views)
 
@@ -1178,6 +1179,34 @@ class FrameCost:
             sets.append((np.ascontiguousarray(e[keep], float), np.ascontiguousarray(nrm[keep], float)))
         self.image_edges = sets
         return sets
+
+    def fix_edge_offsets(self, states: Sequence[BoneState], **model) -> dict:
+        """Fix a per-point edge offset for every bone and view: the constant ``edge_offsets_px``
+        plus :func:`recon.edge_offsets.edge_offset_variation` predicted at ``states`` (keyword
+        ``model`` settings are passed on), looked up by the nearest model point. Sets (and
+        returns) :attr:`edge_offset_fields`; copies made afterwards share it. Bones with a
+        fitted scale other than 1 keep the constant."""
+        from scipy.spatial import cKDTree
+
+        from .edge_offsets import edge_offset_variation
+
+        states = list(states)
+        fields = {}
+        poses = [s.pose for s in states]
+        for v, ev in enumerate(self.views):
+            for b, (mesh, state) in enumerate(zip(self.meshes, states)):
+                if state.scale != 1.0:
+                    continue
+                sample = contour_sample(mesh, state, ev.camera, min(self.spacing_px, 1.0), contour=self.contour,
+                                        classify=True)
+                if len(sample.points_model) == 0:
+                    continue
+                uv, _ = project_with_jacobian(sample.points_model, state, self.centres[b], ev.camera)
+                variation = edge_offset_variation(self.meshes, poses, ev.camera, uv, sample.outward_px,
+                                                  outline_of=b, **model)
+                fields[b, v] = (cKDTree(sample.points_model), variation)
+        self.edge_offset_fields = fields
+        return fields
 
     def _image_residuals(self, v: int, projected: list, jacobian: bool):
         """The ``image`` term of view ``v``: each fixed image edge point's distance, along its own
@@ -1240,6 +1269,7 @@ class FrameCost:
             for v, ev in enumerate(self.views):
                 points[b, v] = contour_sample(mesh, state, ev.camera, self.spacing_px, contour=self.contour,
                                               classify=(self.edge_offsets_px[b] != 0.0 or self.polarity[v] != 0
+                                                        or (b, v) in self.edge_offset_fields
                                                         or (self.occlusion and len(self.meshes) == 2)),
                                               mask_cache=self._mask_caches.setdefault((b, v), {}))
         return self._evaluate(states, points, None, jacobian)
@@ -1293,7 +1323,11 @@ class FrameCost:
             n_points[b, v] = len(pts)
             n = max(len(pts), 1)
             uv, juv = project_with_jacobian(pts, state, self.centres[b], ev.camera)
-            if self.edge_offsets_px[b] != 0.0 and len(pts):
+            field = self.edge_offset_fields.get((b, v))
+            if field is not None and len(pts):  # per point: the nearest fixed point's offset
+                per_point = self.edge_offsets_px[b] + field[1][field[0].query(pts, k=1)[1]]
+                uv = uv - per_point[:, None] * sample.outward_px
+            elif self.edge_offsets_px[b] != 0.0 and len(pts):
                 uv = uv - self.edge_offsets_px[b] * sample.outward_px
             juv = juv[:, :, :k] if jacobian else None
             projected[b, v] = (uv, juv, sample.outward_px)

@@ -130,12 +130,14 @@ from .progress import Cancelled, CancelToken, Progress, ProgressCallback
 
 __all__ = [
     "RegistrationOptions", "RegistrationResult", "StartRecord", "register_frame", "mirror_states",
-    "perturbed_states", "tilted_states", "grid64_states", "pyramid_level", "METHODS",
+    "perturbed_states", "tilted_states", "grid64_states", "pyramid_level", "METHODS", "SINGLE_VIEW_TRUNCATIONS_PX",
 ]
 
 METHODS = ("auto", "lm", "cubic", "pattern")
 _LOCAL_DOFS = ("rx_deg", "ry_deg", "rz_deg", "x_mm", "y_mm", "z_mm")
 _JT_DOFS = ("x_mm", "y_mm", "z_mm", "z_rot_deg", "x_rot_deg", "y_rot_deg")
+#: the default schedule for one view: :data:`recon.costs.DEFAULT_TRUNCATIONS_PX` and a 3 px stage
+SINGLE_VIEW_TRUNCATIONS_PX: tuple[float, ...] = (*DEFAULT_TRUNCATIONS_PX, 3.0)
 
 
 @dataclass(frozen=True)
@@ -143,9 +145,17 @@ class RegistrationOptions:
     """Settings of :func:`register_frame` (defaults measured on the real Kneel_1 frames).
 
     method : "auto", "lm", "cubic" or "pattern" (see the module notes).
-    truncations_px : the coarse-to-fine truncation schedule; ``None``: (20, 10, 5) px for one
-        view, (60, 20, 10, 5) for two (a depth error of camera 1 is an in-plane offset of
-        tens of pixels in camera 2).
+    truncations_px : the coarse-to-fine truncation schedule; ``None``: (20, 10, 5, 3) px for
+        one view (:data:`SINGLE_VIEW_TRUNCATIONS_PX`), (60, 20, 10, 5) for two (a depth error
+        of camera 1 is an in-plane offset of tens of pixels in camera 2). The single-view 3 px
+        stage: in one view the depth rests on the size of the outline alone, and the parts of
+        an attenuated bone's outline whose edge lies 1.5-3 px further in than elsewhere (a
+        thin ridge such as the trochlear facet, the joint line) pulled the size, hence the
+        depth, while they were inside the truncation. Measured (``fluorokin bench pose`` set
+        2, single plane, 30 attenuated Fregly random-knee frames, femur and tibia together,
+        ``auto``): femur depth precision 2.91 -> 2.26 mm, rotations 0.39/0.38/0.15 ->
+        0.33/0.29/0.13 deg; tibia gross failures 2 -> 0; a further 2 px stage: femur depth
+        2.41 mm.
     weights : :class:`recon.costs.CostWeights` (edge, matched, collision).
     spacing_px : contour sample spacing in the image.
     contour : "outer" (silhouette outline; implants) or "all" (with internal contours).
@@ -154,6 +164,14 @@ class RegistrationOptions:
         default 0.5 px was measured on the real implants (the steepest gradient lies 0.3-0.9 px
         inside the reference outlines); issue 3 item 6 calibrates it on synthetic images.
     edge_model : "auto", "line" or "distance" (see :class:`recon.costs.FrameCost`).
+    edge_offset_model, edge_offset_rounds : "constant" (default: ``edge_offset_px`` everywhere;
+        implants, flat-shaded images) or "profile" (attenuated bone): after the starts, the
+        best result is refined ``edge_offset_rounds`` times at the final truncation with a
+        per-point offset, the constant plus :func:`recon.edge_offsets.edge_offset_variation`
+        predicted at the current poses (the edge lies further in where the ray skims a thin
+        ridge). Measured (bench pose set 2, single plane, 30 attenuated random-knee frames,
+        both bones): femur depth precision 2.26 -> 1.62 mm, rotations 0.33/0.29/0.13 ->
+        0.23/0.23/0.08 deg (see :mod:`recon.edge_offsets`).
     polarity : +1 (the model is darker than its surroundings: bone and metal in fluoroscopy as
         displayed here, the default), -1 (brighter: inverted displays), 0 (either), or "auto"
         (decided per view from the edges at the initial pose, see
@@ -245,6 +263,8 @@ class RegistrationOptions:
     contour: str = "outer"
     edge_offset_px: float | Mapping = 0.5
     edge_model: str = "auto"
+    edge_offset_model: str = "constant"
+    edge_offset_rounds: int = 2
     polarity: str | int = 1
     coarse_edge_model: str | None = None
     inplane_first: bool = True
@@ -303,6 +323,10 @@ class RegistrationOptions:
             raise ValueError("the contour sample spacing must be positive")
         if int(self.pyramid_levels) < 0:
             raise ValueError(f"pyramid_levels must be >= 0, got {self.pyramid_levels}")
+        if self.edge_offset_model not in ("constant", "profile"):
+            raise ValueError(f"unknown edge_offset_model {self.edge_offset_model!r} (constant or profile)")
+        if int(self.edge_offset_rounds) < 1:
+            raise ValueError(f"edge_offset_rounds must be >= 1, got {self.edge_offset_rounds}")
         if self.cubic_directions not in ("hessian", "pose"):
             raise ValueError(f"unknown cubic_directions {self.cubic_directions!r} (hessian or pose)")
 
@@ -933,7 +957,7 @@ def register_frame(
         if min(seen) < 0.1:  # long bones reach beyond the field of view: only flag the extreme
             flags.append("partly_outside_view")
     truncations = tuple(float(t) for t in (options.truncations_px or (
-        DEFAULT_TRUNCATIONS_PX if len(views) == 1 else (60.0, *DEFAULT_TRUNCATIONS_PX))))
+        SINGLE_VIEW_TRUNCATIONS_PX if len(views) == 1 else (60.0, *DEFAULT_TRUNCATIONS_PX))))
     collision = None
     weights = options.weights
     if weights.image == 0 and (options.image_term == "on" or (options.image_term == "single" and len(views) == 1)):
@@ -1081,10 +1105,23 @@ def register_frame(
         if pat_lin.cost < lin.cost:
             best, lin, converged = len(finals) - 1, pat_lin, pat_conv
 
+    final_cost = costs[final_tau]
+    if options.edge_offset_model == "profile":
+        final_cost = final_cost.with_truncation(final_tau)
+        start_poses, before, states = run.poses(lin.states), run.iterations, lin.states
+        for i in range(int(options.edge_offset_rounds)):
+            final_cost.fix_edge_offsets(states)
+            lin, converged = _run_schedule({final_tau: final_cost}, states, (final_tau,), run, options, method,
+                                           f"edge-offset profile {i + 1}")
+            states = lin.states
+        records.append(StartRecord("edge-offset profile", start_poses, run.poses(states), lin.cost,
+                                   run.iterations - before, converged, {n: s.scale for n, s in zip(names, states)}))
+        best = len(records) - 1
+
     # the final linearisation with the Jacobian (pattern search does not keep one)
-    lin = costs[final_tau].linearise(lin.states)
+    lin = final_cost.linearise(lin.states)
     run.evaluations += 1
-    result = _finish(lin, costs[final_tau], names, mesh_list, views, options, run, records, best, converged,
+    result = _finish(lin, final_cost, names, mesh_list, views, options, run, records, best, converged,
                      flags, time.perf_counter() - t0)
     return result
 

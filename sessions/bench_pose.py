@@ -54,8 +54,10 @@ zeroes the mean out-of-plane error of registrations started from the truth (a se
 from the outline median; the fit does not weigh every outline point alike, so the median
 under-corrects). Before/after, on sets 1 and 2
 (single-plane, and set 2 biplane) with the default optimiser: no correction
-(``edge_offset_px = 0``), the calibrated edge offset, Zhang's scale factor fitted per frame
-(``fit_scale``, no offset), the calibrated offset with the scale fitted too (the check: the
+(``edge_offset_px = 0``), Zhang's scale factor fitted per frame (``fit_scale``, no offset),
+the calibrated constant edge offset, the calibrated offset with the per-point profile model
+(:data:`EDGE_OFFSET_MODELS`: attenuated images are registered this way in the accuracy tables;
+:mod:`recon.edge_offsets`), the calibrated offset with the scale fitted too (the check: the
 scale should then come out 1), and Zhang's constant scale factor (the model scaled by the
 mean fitted factor, rigid, no offset). Scaled models are scaled about their vertex centroid
 (mid-shaft for a whole femur), so a scale below 1 also moves the knee end: errors are
@@ -141,6 +143,10 @@ SETS = {
 #: Training subjects of the population used (never the mean; 89, 170 and 271 are outliers).
 DEFAULT_SUBJECTS = (3, 17, 42, 120, 230)
 BONES = ("femur", "tibia")
+#: the edge-offset model per modality (:class:`recon.register.RegistrationOptions`): attenuated
+#: bone edges lie further in where the ray skims a thin ridge (:mod:`recon.edge_offsets`); a
+#: flat-shaded silhouette's edge is on the outline everywhere
+EDGE_OFFSET_MODELS = {"attenuated": "profile", "flat": "constant"}
 FAST_METHODS = ("lm", "auto")
 GROSS_DEG, GROSS_MM = 5.0, 10.0
 
@@ -269,7 +275,8 @@ def _summary(records: list[dict]) -> dict:
 
 
 def _calibrate_edge_offsets(subjects, cams, seed: int, images: int, say, joint: bool = True) -> dict:
-    """``edge_offset_px`` per modality and bone, calibrated on images (seeds) not used elsewhere.
+    """``edge_offset_px`` per modality and bone, calibrated on images (seeds) not used elsewhere,
+    with the modality's ``edge_offset_model`` (:data:`EDGE_OFFSET_MODELS`).
 
     1. Geometry: the median offset of the image edges from the projected true outline
        (:func:`recon.accuracy.edge_offsets_px`, px, + inward).
@@ -287,6 +294,7 @@ def _calibrate_edge_offsets(subjects, cams, seed: int, images: int, say, joint: 
     frames = _frames("random", subjects, cams[:1], images, seed + 1000)
     out = {}
     for modality, flat in (("attenuated", False), ("flat", True)):
+        model = EDGE_OFFSET_MODELS["flat" if flat else "attenuated"]
         scenes = []
         for k, (si, poses) in enumerate(frames):
             sub = subjects[si]
@@ -300,7 +308,7 @@ def _calibrate_edge_offsets(subjects, cams, seed: int, images: int, say, joint: 
         def mean_z(bone, offset):
             offs = {b: geometric for b in BONES}
             offs[bone] = float(offset)
-            opts = RegistrationOptions(edge_offset_px=offs, starts="single")
+            opts = RegistrationOptions(edge_offset_px=offs, edge_offset_model=model, starts="single")
             z = [pose_errors(_register_knee(sub.models, [ev], {b: Pose(poses[b]) for b in BONES}, opts,
                                             joint)[bone][0].poses[bone], poses[bone])[2]
                  for sub, poses, ev in scenes]
@@ -321,6 +329,7 @@ def _calibrate_edge_offsets(subjects, cams, seed: int, images: int, say, joint: 
             fitted[b] = best[0]
         out[modality] = {
             "edge_offset_px": fitted,
+            "edge_offset_model": model,
             "outline_median_px": geometric,
             "p25_px": outline["p25_px"], "p75_px": outline["p75_px"],
             "points": outline["points"], "images": len(frames),
@@ -367,6 +376,7 @@ def _accuracy(subjects, set_no: str, cams, images: int, methods, slow_images: in
     kind, flat, _ = SETS[set_no]
     frames = _frames(kind, subjects, cams, images, seed, independent_bones)
     offset = offsets["flat" if flat else "attenuated"]["edge_offset_px"]
+    model = offsets["flat" if flat else "attenuated"].get("edge_offset_model", "constant")
     out = {m: {b: [] for b in BONES} for m in methods}
     kept = []
     t_set = time.perf_counter()
@@ -383,7 +393,7 @@ def _accuracy(subjects, set_no: str, cams, images: int, methods, slow_images: in
         for m in methods:
             if m not in FAST_METHODS and k >= slow_images:
                 continue
-            opts = RegistrationOptions(method=m, edge_offset_px=dict(offset))
+            opts = RegistrationOptions(method=m, edge_offset_px=dict(offset), edge_offset_model=model)
             for b, (res, secs) in _register_knee(sub.models, evs, starts, opts, joint).items():
                 out[m][b].append({**_record(res, sub.models[b], b, poses[b], secs), "image": k,
                                   "subject": sub.index})
@@ -410,24 +420,26 @@ def _edge_bias(subjects, frames, set_no, views, corrected_records, offsets, say,
     cams = fluoroscope_cameras(views)
     frames = [(si, poses, [frame_evidence(img, cam) for img, cam in zip(imgs, cams)], starts)
               for si, poses, imgs, starts in frames]
-    for label, opts in (("uncorrected (edge offset 0 px)", replace(base, edge_offset_px=0.0)),
-                        ("scale factor fitted per frame (Zhang; offset 0)", replace(base, edge_offset_px=0.0,
-                                                                                     fit_scale=True))):
+
+    def run(opts):
         recs = {b: [] for b in BONES}
-        for k, (si, poses, evs, starts) in enumerate(frames):
+        for si, poses, evs, starts in frames:
             sub = subjects[si]
             for b, (res, secs) in _register_knee(sub.models, evs, starts, opts, joint).items():
                 recs[b].append(_record(res, sub.models[b], b, poses[b], secs))
-        variants[label] = recs
-    variants[f"edge offset femur {off['femur']:g} px, tibia {off['tibia']:g} px (calibrated)"] = corrected_records
+        return recs
+
+    variants["uncorrected (edge offset 0 px)"] = run(replace(base, edge_offset_px=0.0))
+    variants["scale factor fitted per frame (Zhang; offset 0)"] = run(replace(base, edge_offset_px=0.0,
+                                                                              fit_scale=True))
+    variants[f"constant edge offset femur {off['femur']:g} px, tibia {off['tibia']:g} px"] = run(
+        replace(base, edge_offset_px=dict(off)))
+    variants[f"edge offset femur {off['femur']:g} px, tibia {off['tibia']:g} px + per-point profile model "
+             "(calibrated; the accuracy tables)"] = corrected_records
     # the check of the calibration: with the offset, a fitted scale factor should come out 1
-    recs = {b: [] for b in BONES}
-    for k, (si, poses, evs, starts) in enumerate(frames):
-        sub = subjects[si]
-        opts = replace(base, edge_offset_px=dict(off), fit_scale=True)
-        for b, (res, secs) in _register_knee(sub.models, evs, starts, opts, joint).items():
-            recs[b].append(_record(res, sub.models[b], b, poses[b], secs))
-    variants["calibrated edge offset + scale factor fitted per frame"] = recs
+    # (a scaled bone keeps the constant offset: the profile model renders the unscaled model)
+    variants["calibrated edge offset + scale factor fitted per frame"] = run(
+        replace(base, edge_offset_px=dict(off), fit_scale=True))
     # Zhang's constant scale factor: the model scaled about its centroid by the mean fitted factor
     fitted = variants["scale factor fitted per frame (Zhang; offset 0)"]
     lam = {}

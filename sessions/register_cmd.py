@@ -57,6 +57,9 @@ def add_register_parser(subparsers) -> None:
                    help="model outline only (implants; default) or with internal contours (bones)")
     p.add_argument("--edge-offset", type=float, default=None, metavar="PX",
                    help="edge-bias correction: image edges lie this many px inside the true outline (default 0.5)")
+    p.add_argument("--edge-offset-model", choices=("constant", "profile"), default="constant",
+                   help="constant: --edge-offset everywhere (implants; default); profile: plus the per-point "
+                        "variation predicted from the model's attenuation profile (bone; recon.edge_offsets)")
     p.add_argument("--canny", default=None, metavar="LOW,HIGH", help="Canny thresholds, 8-bit units (default 10,30)")
     p.add_argument("--sigma", type=float, default=None, metavar="PX", help="Gaussian sigma before Canny (default 1)")
     p.add_argument("--progress", action="store_true", help="print every iteration on stderr")
@@ -68,7 +71,8 @@ def cmd_register(args) -> int:
         images=[args.image] + ([args.image2] if args.image2 else []),
         calibrations=[args.calibration] + ([args.calibration2] if args.calibration2 else []),
         models=args.model, inits=args.init, method=args.method, fit_scale=args.scale, starts=args.starts,
-        contour=args.contour, edge_offset_px=args.edge_offset, canny=args.canny, sigma_px=args.sigma,
+        contour=args.contour, edge_offset_px=args.edge_offset, edge_offset_model=args.edge_offset_model,
+        canny=args.canny, sigma_px=args.sigma,
         progress=_stderr_progress if args.progress else None,
     )
     from sessions.atomic import atomic_write_text
@@ -112,7 +116,8 @@ def _model_names(paths) -> list[str]:
 
 
 def run_register(*, images, calibrations, models, inits, method="auto", fit_scale=False, starts="auto",
-                 contour="outer", edge_offset_px=None, canny=None, sigma_px=None, progress=None):
+                 contour="outer", edge_offset_px=None, edge_offset_model="constant", canny=None, sigma_px=None,
+                 progress=None):
     """Read the files, register, and return ``(payload dict for RESULT.json, RegistrationResult)``."""
     from recon.camera import rebase_to_first_camera
     from recon.costs import frame_evidence
@@ -151,7 +156,7 @@ def run_register(*, images, calibrations, models, inits, method="auto", fit_scal
     except (TypeError, ValueError):
         n_starts = None
     opt_kwargs = dict(method=method, fit_scale=bool(fit_scale), starts=n_starts if n_starts is not None else starts,
-                      contour=contour)
+                      contour=contour, edge_offset_model=edge_offset_model)
     if edge_offset_px is not None:
         opt_kwargs["edge_offset_px"] = float(edge_offset_px)
     options = RegistrationOptions(**opt_kwargs)

@@ -161,7 +161,9 @@ def test_bench_pose_command_end_to_end(tmp_path, population, capsys):
     assert 0.8 < cal["attenuated"]["outline_median_px"] < 1.8 and abs(cal["flat"]["outline_median_px"]) < 0.3
     assert set(cal["attenuated"]["edge_offset_px"]) == {"femur", "tibia"}
     (section,) = report["edge_bias"]
-    assert section["set"] == "2" and len(section["variants"]) == 5
+    assert section["set"] == "2" and len(section["variants"]) == 6
+    assert any("per-point profile model" in label for label in section["variants"])
+    assert cal["attenuated"]["edge_offset_model"] == "profile" and cal["flat"]["edge_offset_model"] == "constant"
     sp = report["speed"]
     assert sp["frames"] == 3 and set(sp["neighbour_ms"]) == {"femur", "tibia"}
     names = [t["target"] for t in report["targets"]]

@@ -105,6 +105,31 @@ def test_single_plane_command_writes_the_result(files, capsys):
     assert "wrote" in capsys.readouterr().out
 
 
+def test_edge_offset_model_through_the_command(tmp_path, population, capsys):
+    """--edge-offset-model profile on an attenuated synthetic femur frame (a `fluorokin synth`
+    study's files), from the issue's start range."""
+    from sessions.synth_study import write_synth_study
+
+    study = write_synth_study(tmp_path / "study", subject=3, motion="random", frames=1, views=1, seed=3,
+                              populations=population)
+    frame = json.loads((study / "truth.json").read_text())["frames"][0]
+    truth = Pose(np.array(frame["poses"]["femur"]))
+    out = tmp_path / "r.json"
+    args = ["register", str(study / frame["files"]["cam1"]), "--calibration", str(study / "calibration" / "cam1.txt"),
+            "--model", str(study / "models" / "femur.ply"), "--init", _init(truth, [2.0, -2.0, 15.0, 3.0, -3.0, 2.0]),
+            "--out", str(out), "--edge-offset", "1.5"]
+    assert main(args + ["--edge-offset-model", "profile"]) == 0
+    res = json.loads(out.read_text())
+    assert res["starts"][res["best_start"]]["label"] == "edge-offset profile"
+    got = _pose(res["pose_jts"])
+    assert pose_distance(got, truth)[1] < 1.0
+    assert np.abs(got.translation_mm[:2] - truth.translation_mm[:2]).max() < 0.5
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:  # argparse's own usage error
+        main(args + ["--edge-offset-model", "curvature"])
+    assert exc.value.code == 2 and "curvature" in capsys.readouterr().err
+
+
 def test_cubic_method_through_the_command(files):
     """--method cubic (Fregly's univariate cubic-fit search) from the issue's start range, next to
     --method lm from the same start."""
