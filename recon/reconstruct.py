@@ -100,6 +100,27 @@ upper bounds; CPU times in brackets)
   the same first pass and no size), 120 frames 6.0 / 0.53 mm with 30 shape frames, 3.4 / 0.64
   mm with 60 (the femur varies most; see ``fluorokin bench shape`` for Table 1).
 
+* Where the remaining error came from (held-out subject 230, 60-frame biplane deep knee bend,
+  helper measurement on 2 shared cores): the cost at the true shape and poses was *higher* than
+  at the reconstruction, i.e. the cost's minimum was not the truth. Three biases, each measured
+  by starting the joint stage at the true shape and poses and seeing where it goes: (1) the edge
+  offset: Table 1's attenuated images have their edges 1.2-1.3 px inside the true outline
+  (:func:`recon.accuracy.outline_edge_offsets`), not the default 0.5 px (implant frames); with
+  it the tibia's size ratio went 0.991 -> 1.002 and its RMS 1.31 -> 0.79 mm, the femur stayed
+  2.4 % small; (2) internal contours (``contour="all"``): the far condyle's and the plateau's
+  inner edges lie at other offsets, and the femur's cost at the truth was 20 % above the
+  reconstruction's; with the outline only the truth is the lower (femur 3.56 -> 2.42 mm);
+  (3) the prior: at 2e-4 (frame-averaged) it pulled a started-at-the-truth femur from 0.07 to
+  2.25 mm (2e-5: 1.19, 0: 0.27 mm) -- the population *is* a 10-mode model, and 0.1 SD of mode 0
+  (size) is 2.6 mm RMS over the femur, so the size must not be shrunk. Defaults now: outline,
+  prior 6e-5 per frame (``/ F``), truncations 20/10/5/3 px biplane (the 3 px stage: femur 2.45 ->
+  1.70 mm; without the 20 px stage a 2-frame sequence loses a pose), 10/5/3 px single plane. Subject 230 biplane: femur 3.69
+  -> 1.58 mm, tibia 1.27 -> 0.84 mm.
+* Single plane, depth anchors (``depth_anchors``, the analyst's seed frames): subject 147,
+  60 frames (outline, calibrated offset, prior 2e-6, truncations 10/5/3), the tibia 3.06 mm without them (its size re-check rejected: the tibia had run
+  31 % off along the size/depth valley), 2.01 mm with them (the re-check then finds the seeds'
+  depths held: scale 1.0000).
+
 Viewer / API seam: ``reconstruct_sequence(models, views, init_poses, options=..., callback=...,
 cancel=...) -> ReconstructionResult`` -- models ``{bone: ShapeModel}``, views ``{frame:
 [FrameEvidence per camera]}``, init_poses ``{frame: {bone: Pose}}`` (model -> camera 1).
@@ -348,7 +369,11 @@ class ReconstructionOptions:
     registration : :class:`recon.register.RegistrationOptions` of the first stage-1 pass
         (default: LM, one start, the outline).
     refine_registration : stage-1 options of later rounds (default: single start, 10/5 px).
-    truncations_px : coarse-to-fine truncations of the shape (and joint) stage.
+    truncations_px : coarse-to-fine truncations of the shape (and joint) stage; ``None``:
+        (10, 5, 3) px for one view, (20, 10, 5, 3) for two (:meth:`truncations_for`). Measured:
+        single plane, subject 147, 60 frames, the 20 px stage let the tibia latch onto other
+        edges (4.79 mm; without it 0.45 mm, femur 1.02 -> 0.94); biplane it helps (subject 230
+        femur 1.85 -> 1.58 mm; a 2-frame 320x240 sequence loses a pose without it).
     prior_weight : weight of ``|z|^2`` against one frame's edge cost (the edge term is averaged
         over the ``F`` shape frames, so the prior enters as ``prior_weight / F``: more frames,
         more evidence, a weaker pull to the mean). Measured (held-out subject 230, 60-frame
@@ -377,7 +402,7 @@ class ReconstructionOptions:
     rounds: int = 2
     registration: object = None
     refine_registration: object = None
-    truncations_px: tuple = (20.0, 10.0, 5.0, 3.0)
+    truncations_px: tuple | None = None
     prior_weight: float = 6e-5
     max_iterations: int = 15
     tol: float = 1e-3
@@ -405,7 +430,8 @@ class ReconstructionOptions:
             raise ValueError("rounds must be >= 1")
         if not (self.prior_weight >= 0):
             raise ValueError("prior_weight must be >= 0")
-        if not self.truncations_px or any(not float(t) > 0 for t in self.truncations_px):
+        if self.truncations_px is not None and (not self.truncations_px or
+                                                any(not float(t) > 0 for t in self.truncations_px)):
             raise ValueError("truncations must be positive pixel distances")
         if int(self.max_shape_frames) < 0 or int(self.max_shape_frames) == 1:
             raise ValueError(f"max_shape_frames must be 0 (all) or at least 2, got {self.max_shape_frames}")
@@ -416,6 +442,12 @@ class ReconstructionOptions:
         if not all(isinstance(o, (int, float, np.floating)) and math.isfinite(o) for o in offsets):
             raise ValueError(f"edge_offset_px must be a finite number of pixels or a mapping bone -> px, got "
                              f"{self.edge_offset_px!r}")
+
+    def truncations_for(self, n_views: int) -> tuple:
+        """The shape stage's truncations (px) for ``n_views`` cameras (see ``truncations_px``)."""
+        if self.truncations_px is not None:
+            return tuple(float(t) for t in self.truncations_px)
+        return (10.0, 5.0, 3.0) if int(n_views) == 1 else (20.0, 10.0, 5.0, 3.0)
 
     def edge_offsets_for(self, names) -> list[float]:
         """The edge offset (px) of each bone in ``names`` (a mapping must name every one)."""
@@ -503,6 +535,9 @@ class _SequenceCost:
         self.prior_mean = np.zeros(self.n_shape)  # the prior's centre (standardised coefficients)
         self.edge_offsets = options.edge_offsets_for(names)
         self.anchors: dict = {}  # frame -> [(bone index, model point (3,), distance from the source mm)]
+        n_views = len(next(iter(views.values()))) if views else 1
+        self.taus = options.truncations_for(n_views)
+        self.final_tau = float(self.taus[-1])
 
     @property
     def prior_w(self) -> float:
@@ -655,7 +690,7 @@ class _Driver:
 
     def check(self, z, poses):
         if self.cancel is not None and self.cancel.cancelled:
-            tau = float(self.o.truncations_px[-1])
+            tau = self.seq.final_tau
             try:
                 cost, terms, _ = self.seq.evaluate(z, poses, tau, jacobian=False)
             except Exception:  # pragma: no cover - best effort for the partial result
@@ -718,7 +753,7 @@ class _Driver:
         from .register import register_frame
 
         frames = list(self.frames if frames is None else frames)
-        tau = float(self.o.truncations_px[-1])
+        tau = self.seq.final_tau
         costs = _frame_costs(self.seq, z, poses, tau, frames)
         ref = float(np.percentile(list(costs.values()), 25))
         limit = max(self.o.outlier_factor * ref, self.o.outlier_min_cost)
@@ -993,7 +1028,7 @@ def reconstruct_sequence(models: Mapping, views: Mapping, init_poses: Mapping, *
         poses, flags = drv.stage1(z, poses, first=True, frames=candidates)
     poses = drv.screen(z, poses, frames=candidates)
     shape_frames = list(drv.seq.active)
-    taus = [float(t) for t in options.truncations_px]
+    taus = list(drv.seq.taus)
     cost, terms, _ = drv.seq.evaluate(z, poses, taus[-1], jacobian=False)
     drv.report("stage 1 (mean shape)", z, poses, cost, terms)
     converged = False
