@@ -113,7 +113,8 @@ upper bounds; CPU times in brackets)
   (3) the prior: at 2e-4 (frame-averaged) it pulled a started-at-the-truth femur from 0.07 to
   2.25 mm (2e-5: 1.19, 0: 0.27 mm) -- the population *is* a 10-mode model, and 0.1 SD of mode 0
   (size) is 2.6 mm RMS over the femur, so the size must not be shrunk. Defaults now: outline,
-  prior 6e-5 per frame (``/ F``), truncations 20/10/5/3 px biplane (the 3 px stage: femur 2.45 ->
+  prior 6e-5 per frame (``/ F``) biplane, 6e-3 single plane (the medio-lateral extent is the
+  prior's there), truncations 20/10/5/3 px biplane (the 3 px stage: femur 2.45 ->
   1.70 mm; without the 20 px stage a 2-frame sequence loses a pose), 10/5/3 px single plane. Subject 230 biplane: femur 3.69
   -> 1.58 mm, tibia 1.27 -> 0.84 mm.
 * Single plane, depth anchors (``depth_anchors``, the analyst's seed frames): subject 147,
@@ -379,8 +380,10 @@ class ReconstructionOptions:
         more evidence, a weaker pull to the mean). Measured (held-out subject 230, 60-frame
         biplane deep knee bend, started at the true shape and poses, calibrated edge offset):
         the old 2e-4 without the ``/ F`` (6e-3 per frame) moved the femur from 0.07 mm to
-        2.25 mm, 2e-5 to 1.19 mm, 0 to 0.27 mm; the default 6e-5 (2e-6 at 30 frames) keeps
-        2-frame sequences posed (tests/test_reconstruct.py).
+        2.25 mm, 2e-5 to 1.19 mm, 0 to 0.27 mm. ``None`` (default): 6e-5 for two views (2e-6 at
+        30 frames; it keeps 2-frame sequences posed, tests/test_reconstruct.py) and 6e-3 for one
+        (a sagittal view does not see the bones' medio-lateral extent, which only the prior
+        speaks to: subject 147, 60 frames, tibia 5.11 mm at 6e-5, 1.78 at 6e-4, 0.60 at 6e-3).
     max_iterations : LM iterations (pattern: polls) per truncation of the shape stage.
     tol : relative cost decrease that ends a stage / the alternation.
     max_step_sd : largest change of any ``z`` per LM step.
@@ -403,7 +406,7 @@ class ReconstructionOptions:
     registration: object = None
     refine_registration: object = None
     truncations_px: tuple | None = None
-    prior_weight: float = 6e-5
+    prior_weight: float | None = None
     max_iterations: int = 15
     tol: float = 1e-3
     max_step_sd: float = 2.0
@@ -428,7 +431,7 @@ class ReconstructionOptions:
             raise ValueError(f"shape_optimiser must be one of {SHAPE_OPTIMISERS}, got {self.shape_optimiser!r}")
         if int(self.rounds) < 1:
             raise ValueError("rounds must be >= 1")
-        if not (self.prior_weight >= 0):
+        if self.prior_weight is not None and not (self.prior_weight >= 0):
             raise ValueError("prior_weight must be >= 0")
         if self.truncations_px is not None and (not self.truncations_px or
                                                 any(not float(t) > 0 for t in self.truncations_px)):
@@ -442,6 +445,12 @@ class ReconstructionOptions:
         if not all(isinstance(o, (int, float, np.floating)) and math.isfinite(o) for o in offsets):
             raise ValueError(f"edge_offset_px must be a finite number of pixels or a mapping bone -> px, got "
                              f"{self.edge_offset_px!r}")
+
+    def prior_for(self, n_views: int) -> float:
+        """The prior's weight per frame for ``n_views`` cameras (see ``prior_weight``)."""
+        if self.prior_weight is not None:
+            return float(self.prior_weight)
+        return 6e-3 if int(n_views) == 1 else 6e-5
 
     def truncations_for(self, n_views: int) -> tuple:
         """The shape stage's truncations (px) for ``n_views`` cameras (see ``truncations_px``)."""
@@ -537,12 +546,13 @@ class _SequenceCost:
         self.anchors: dict = {}  # frame -> [(bone index, model point (3,), distance from the source mm)]
         n_views = len(next(iter(views.values()))) if views else 1
         self.taus = options.truncations_for(n_views)
+        self.prior_per_frame = options.prior_for(n_views)
         self.final_tau = float(self.taus[-1])
 
     @property
     def prior_w(self) -> float:
         """The prior's weight in the frame-averaged cost: ``prior_weight`` per frame over the frames."""
-        return float(self.o.prior_weight) / max(len(self.active), 1)
+        return self.prior_per_frame / max(len(self.active), 1)
 
     def split(self, z):
         return [np.asarray(z[self.offsets[i]:self.offsets[i + 1]], float) for i in range(len(self.models))]

@@ -35,20 +35,25 @@ Caveat: the population's subjects are 10-mode PCA reconstructions, so linear PCA
 components rebuilds held-out subjects almost exactly (what remains is the rigid
 alignment's residue); the component sweep is the informative part.
 
-Measured Table 1 with the edge offset calibrated, outline-only contours, the per-frame prior and the
-single-plane depth anchors (``fluorokin bench shape --parts table1 --subjects 5 --frames 60``, one run
-after the other on the 2 cores shared with other helpers, load average 1.5-4: times are upper bounds)
+Measured Table 1 with the edge offset calibrated, outline-only contours, the per-frame prior (6e-3
+one view, 6e-5 two), the shape truncations per view count and the single-plane depth anchors
+(``fluorokin bench shape --parts table1 --subjects 5 --frames 60 --views 1`` and the biplane rows of a
+``--views 1,2`` run made before the single-plane prior and truncations changed -- biplane defaults are
+the same; one run after the other on the 2 cores shared with other helpers, load average 1.5-4:
+times are upper bounds)
 --------------------------------------------------------------------------------------------
 Calibration (subject 282, 6 frames, not evaluated): single plane femur 1.29 / tibia 1.36 px, biplane
 1.23 / 1.27 px (outline median 1.31 / 1.24 px).
 
-* Single plane, subjects 26/147/163/198/230: femur 1.63/1.02/1.54/1.90/2.44 mm (1.71 ± 0.52), tibia
-  1.91/4.79/2.34/1.48/3.09 mm (2.72 ± 1.30); target 1.0 mm MISSED (femur by 0.7 mm, tibia by 1.7 mm).
-  Size ratios 0.985-1.013 (femur), 0.976-1.063 (tibia: 147 is 6 % large). 66-81 s per run.
+* Single plane, subjects 26/147/163/198/230: femur 0.98/0.88/1.36/0.34/1.63 mm (1.04 ± 0.49), tibia
+  0.74/0.60/2.43/2.19/6.12 mm (2.42 ± 2.23); target 1.0 mm MISSED (femur by 0.04 mm, tibia by 1.4 mm).
+  The single-plane tibia is bistable: 147 gave 0.45 mm with its offset 1.360 px and 5.11 mm with
+  1.361 px (the same otherwise; prior 6e-5 then), so one subject's tibia row can move by mm between
+  runs. Size ratios 0.99-1.01 (femur), 0.95-1.02 (tibia; 230 is 5 % small). 61-104 s per run.
 * Biplane: femur 0.20/0.29/0.49/2.07/1.70 mm (0.95 ± 0.87), tibia 0.22/0.74/0.98/0.62/0.83 mm
   (0.68 ± 0.29); target 0.8 mm: tibia met, femur MISSED by 0.15 mm (198 and 230; size ratios 1.014
   and 0.989, all others within 0.3 %). 98-133 s per run.
-* 120-frame two-bone single-plane run (subject 26): 92 s (target 180 s met); femur 0.90, tibia 1.36 mm.
+* 120-frame two-bone single-plane run (subject 26): 92 s (target 180 s met); femur 0.96, tibia 0.39 mm.
 
 Before (same command, contour "all", edge offset 0.5 px, prior 2e-4 without the ``/ F``, no depth
 anchors; side by side with other benchmarks, load average 4-7)
