@@ -122,7 +122,8 @@ def test_optimise_streams_poses_and_ends_with_a_better_fit(app, page, shot):
     hz = (len(run.push_times) - 1) / (run.push_times[-1] - run.push_times[0])
     assert hz <= 31.0, hz                           # throttled to <= 30 Hz
     assert run.score_after < run.score_before, (run.score_before, run.score_after)
-    final_stage = [c for c, st in zip(run.costs, run.stages) if st.endswith("trunc 5px")]
+    final_tau = run.stages[-1].rsplit("trunc ", 1)[-1]  # the schedule's last truncation (one view: 3px)
+    final_stage = [c for c, st in zip(run.costs, run.stages) if st.endswith(f"trunc {final_tau}")]
     assert final_stage and run.result.cost <= final_stage[0] + 1e-9   # better than where the final stage began
     for bone in run.bones:
         rec = app.study.pose(4, bone, "optimised")
