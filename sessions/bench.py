@@ -211,15 +211,21 @@ def results_table(report: dict, header: list[str], first_column: str = "operatio
     ``report["results"]`` maps a name to ``{median_ms, p90_ms, min_ms, target_ms, meets_target}``;
     a ``None`` target prints as a dash (measured, not gated).
     """
-    lines = header + [
-        "",
-        f"{first_column:<20}{'median ms':>11}{'p90 ms':>10}{'min ms':>10}{'target ms':>11}  ok",
-        "-" * 66,
-    ]
+    rows = []
     for name, r in report["results"].items():
         ok = "-" if r["meets_target"] is None else ("yes" if r["meets_target"] else "NO")
         target = "" if r["target_ms"] is None else f"{r['target_ms']:.2f}"
-        lines.append(f"{name:<20}{r['median_ms']:>11.3f}{r['p90_ms']:>10.3f}{r['min_ms']:>10.3f}{target:>11}  {ok}")
+        rows.append((name, f"{r['median_ms']:.3f}", f"{r['p90_ms']:.3f}", f"{r['min_ms']:.3f}", target, ok))
+    titles = (first_column, "median ms", "p90 ms", "min ms", "target ms", "ok")
+    # columns as wide as their widest entry (a minutes-long run must not run into its neighbour)
+    widths = [max(len(t), *(len(row[i]) for row in rows)) if rows else len(t) for i, t in enumerate(titles)]
+    widths[0] = max(widths[0], 19)
+
+    def line(cells):
+        return (f"{cells[0]:<{widths[0]}}" + "".join(f"  {c:>{w}}" for c, w in zip(cells[1:5], widths[1:5]))
+                + f"  {cells[5]}")
+
+    lines = header + ["", line(titles), "-" * len(line(titles))] + [line(row) for row in rows]
     lines += ["", ", ".join(f"{k} {v}" for k, v in report["library_versions"].items())]
     return "\n".join(lines)
 
