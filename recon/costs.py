@@ -84,6 +84,7 @@ from scipy.spatial.transform import Rotation
 
 from . import features as F
 from .camera import Camera
+from .edge_offsets import edge_offset_variation
 from .mesh import SurfaceMesh
 from .pose import Pose
 from .render import occluding_contour, silhouette_mask
@@ -1186,10 +1187,6 @@ class FrameCost:
         ``model`` settings are passed on), looked up by the nearest model point. Sets (and
         returns) :attr:`edge_offset_fields`; copies made afterwards share it. Bones with a
         fitted scale other than 1 keep the constant."""
-        from scipy.spatial import cKDTree
-
-        from .edge_offsets import edge_offset_variation
-
         states = list(states)
         fields = {}
         poses = [s.pose for s in states]
@@ -1198,7 +1195,7 @@ class FrameCost:
                 if state.scale != 1.0:
                     continue
                 sample = contour_sample(mesh, state, ev.camera, min(self.spacing_px, 1.0), contour=self.contour,
-                                        classify=True)
+                                        classify=True, mask_cache=self._mask_caches.setdefault((b, v), {}))
                 if len(sample.points_model) == 0:
                     continue
                 uv, _ = project_with_jacobian(sample.points_model, state, self.centres[b], ev.camera)

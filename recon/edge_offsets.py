@@ -36,15 +36,10 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .camera import Camera
+from .features import sample_map
 from .render import thickness_image
 
 __all__ = ["edge_offset_variation"]
-
-
-def _bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    u = np.ascontiguousarray(uv[:, 0], np.float32).reshape(-1, 1)
-    v = np.ascontiguousarray(uv[:, 1], np.float32).reshape(-1, 1)
-    return cv2.remap(image, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).ravel()
 
 
 def edge_offset_variation(meshes, poses, camera: Camera, uv_px: np.ndarray, outward_px: np.ndarray, *,
@@ -99,9 +94,9 @@ def edge_offset_variation(meshes, poses, camera: Camera, uv_px: np.ndarray, outw
     others = sum((p for i, p in enumerate(paths) if i != int(outline_of)), np.zeros_like(paths[0]))
     depths = np.arange(search_px[0], search_px[1] + 1e-9, step_px)
     uv_fine = (uv + margin) * f + (f - 1) / 2.0
-    along = [uv_fine - d * f * out for d in depths]
-    profiles = np.stack([_bilinear(profile_image, q) for q in along], axis=1)
-    shared = np.stack([_bilinear(others, q) for q in along], axis=1).max(axis=1) > 0
+    along = uv_fine[:, None, :] - (depths * f)[None, :, None] * out[:, None, :]  # (N, depths, 2)
+    profiles = sample_map(profile_image, along, outside=None)
+    shared = sample_map(others, along, outside=None).max(axis=1) > 0
     rise = np.gradient(profiles, depths, axis=1)
     j = np.clip(np.argmax(rise, axis=1), 1, len(depths) - 2)
     rows = np.arange(len(j))
@@ -120,5 +115,7 @@ def edge_offset_variation(meshes, poses, camera: Camera, uv_px: np.ndarray, outw
     if k > 1:
         _, near = cKDTree(uv).query(uv, k=k)
         variation = np.median(variation[near], axis=1)
+        if ref.any():  # the smoothing moves the median: about it again, as documented
+            variation -= np.median(variation[ref])
     variation[~own] = 0.0
     return variation

@@ -390,7 +390,8 @@ class ReconstructionOptions:
     contour, edge_offset_px, polarity, spacing_px, collision_weight, collision_tolerance_mm :
         the frame cost (see :class:`recon.costs.FrameCost`). ``edge_offset_px``: one number (px,
         positive inward) or a mapping ``bone -> px`` (a property of the modality and the bone:
-        ``fluorokin bench pose`` / :func:`recon.accuracy.calibrate_edge_offsets` measure it).
+        ``fluorokin bench pose`` / ``fluorokin bench shape`` calibrate it from
+        :func:`recon.accuracy.outline_edge_offsets`).
     max_shape_frames : most frames in the shape (joint / stage-2) stage, evenly spaced over the
         accepted ones (0: all); the other frames are posed afterwards with the final shape by
         :func:`recon.track.track_from_seeds` from the shape frames (anchors, spline predictor).
