@@ -12,6 +12,12 @@ statistics, signed distance maps, and the best achievable 3-D-to-3-D fit of a sh
   vertex_scalars={"signed_distance_mm": d})``).
 * :func:`rigid_superimpose` -- Karade's superimposition before measuring: rigid ICP of the
   reconstructed vertices onto the true surface (closest points).
+* :func:`knee_region` / :func:`knee_region_rms` -- the KPCA paper's evaluation region: its CT scans
+  (and so its models and its Table 1) cover 120 mm proximal to 120 mm distal of the joint, the
+  distal femur and the proximal tibia. Our bones are whole (femur 220-539 mm long) while a knee
+  fluoroscopy sees about 200 mm of it; the whole-bone RMS also scores how well the shape model
+  extrapolates the unseen shaft from the knee (a 1 % size error alone is ~1.5 mm RMS over a
+  430 mm femur). Both are reported; the knee region is the like-for-like comparison with the paper.
 * :func:`best_fit` -- the best 3-D-to-3-D fit of a shape model to a true shape in vertex
   correspondence (rigid alignment alternating with the model's projection; the paper's
   "best achievable accuracy", 0.6-0.7 mm for its femur KPCA model).
@@ -21,11 +27,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from .shape_data import apply_transform, surface_rms
+from .shape_data import apply_transform, similarity_transform, surface_rms
 from .surface_distance import closest_points_on_triangles, point_to_surface
 
 __all__ = ["surface_rms", "p2s_stats", "signed_distance_map", "rigid_superimpose", "best_fit",
-           "evaluate_surface"]
+           "evaluate_surface", "knee_region", "knee_region_rms", "KNEE_END", "PAPER_KNEE_EXTENT_MM"]
+
+#: the end of each bone at the knee (model frames are anatomical: +y superior)
+KNEE_END = {"femur": "distal", "tibia": "proximal", "fibula": "proximal"}
+#: the KPCA paper's CT range either side of the joint (its Sec. 3: "120-mm proximal to the joint to 120-mm distal")
+PAPER_KNEE_EXTENT_MM = 120.0
 
 
 def signed_distance_map(vertices, true_vertices, true_faces) -> np.ndarray:
@@ -72,6 +83,39 @@ class _SurfaceQuery:
         n = np.cross(f[:, 1] - f[:, 0], f[:, 2] - f[:, 0])
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
         return q[rows, best], n
+
+
+def knee_region(true_vertices, bone: str, extent_mm: float = PAPER_KNEE_EXTENT_MM, superior=(0.0, 1.0, 0.0)) -> np.ndarray:
+    """Mask of the vertices within ``extent_mm`` of the knee along the bone's superior axis.
+
+    ``true_vertices`` (N, 3) mm in the bone's anatomical model frame (``superior`` its long axis,
+    +y); the joint level is the bone's extreme vertex at its knee end (:data:`KNEE_END`: the
+    femur's most distal condyle point, the tibia's highest plateau point). The KPCA paper's models
+    and accuracy cover this region only (:data:`PAPER_KNEE_EXTENT_MM` either side of the joint)."""
+    if bone not in KNEE_END:
+        raise ValueError(f"no knee end known for bone {bone!r} (known: {', '.join(KNEE_END)})")
+    if not extent_mm > 0:
+        raise ValueError(f"extent_mm must be > 0, got {extent_mm}")
+    v = np.asarray(true_vertices, float).reshape(-1, 3)
+    axis = np.asarray(superior, float)
+    h = v @ (axis / np.linalg.norm(axis))
+    above_joint = h - h.min() if KNEE_END[bone] == "distal" else h.max() - h
+    return above_joint <= float(extent_mm)
+
+
+def knee_region_rms(vertices, true_vertices, bone: str, extent_mm: float = PAPER_KNEE_EXTENT_MM,
+                    superior=(0.0, 1.0, 0.0)) -> tuple[float, int]:
+    """``(rms_mm, n)``: Eq. 19 over the :func:`knee_region` vertices of the truth after rigid superimposition of
+    those vertices only (size kept), ``vertices`` in correspondence with ``true_vertices``."""
+    v = np.asarray(vertices, float).reshape(-1, 3)
+    t = np.asarray(true_vertices, float).reshape(-1, 3)
+    if v.shape != t.shape:
+        raise ValueError(f"the reconstruction has {len(v)} vertices, the truth {len(t)}: eq. 19 needs correspondence")
+    m = knee_region(t, bone, extent_mm, superior)
+    if m.sum() < 3:
+        raise ValueError(f"the knee region of {bone} ({extent_mm} mm) holds {int(m.sum())} vertices")
+    aligned = apply_transform(similarity_transform(v[m], t[m], scaling=False), v[m])
+    return surface_rms(aligned, t[m]), int(m.sum())
 
 
 def rigid_superimpose(vertices, true_vertices, true_faces, iterations: int = 50, tol_mm: float = 1e-6):

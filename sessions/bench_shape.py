@@ -399,7 +399,8 @@ def _reconstruct_case(populations, workdir: Path, subject: int, frames: int, vie
     for b, e in rep["bones"].items():
         ev = e["evaluation"]
         row[b] = {"rms_mm": ev["rms_mm"], "mean_shape_rms_mm": ev["mean_shape_rms_mm"], "size_ratio": ev["size_ratio"],
-                  "p2s_mean_mm": ev["p2s_mm"]["mean"], "p2s_max_mm": ev["p2s_mm"]["max"]}
+                  "p2s_mean_mm": ev["p2s_mm"]["mean"], "p2s_max_mm": ev["p2s_mm"]["max"],
+                  "knee_rms_mm": ev["knee_rms_mm"], "knee_mean_shape_rms_mm": ev["knee_mean_shape_rms_mm"]}
         for stage in ("first_pass", "final"):  # the placed bone against the truth, per frame
             st = (pe.get(stage) or {}).get(b)
             if st:
@@ -429,7 +430,8 @@ def table1(populations: dict, subjects, *, frames: int = 60, views=(1, 2), metho
     out = {"method": method, "frames": int(frames), "image_size": [int(width), int(height)],
            "subjects": [int(s) for s in subjects], "views": {}, "targets_mm": TABLE1_TARGETS_MM,
            "note": ("RMS = eq. 19 over corresponding vertices of the whole bone after rigid superimposition (size "
-                    "kept); seeds: 6 evenly spaced frames 2 mm / 2 deg off the truth (the analyst's), registered, then "
+                    "kept); knee region: the same over the vertices within 120 mm of the joint (the paper's CT range, "
+                    "distal femur and proximal tibia, the bones its Table 1 measures); seeds: 6 evenly spaced frames 2 mm / 2 deg off the truth (the analyst's), registered, then "
                     "tracking (single plane: the mean, its size from the seeds' depths; biplane: the mean scaled by "
                     "the seeds' fitted scale factor)")}
     with tempfile.TemporaryDirectory(prefix="fluorokin-table1-") as tmp:
@@ -453,14 +455,19 @@ def table1(populations: dict, subjects, *, frames: int = 60, views=(1, 2), metho
             for s in subjects:
                 row = _reconstruct_case(populations, work, int(s), int(frames), int(v), method, width, height,
                                         options=options[int(v)])
-                say(f"table 1: {v} view(s) subject {s}: femur {row['femur']['rms_mm']:.2f} mm, tibia "
-                    f"{row['tibia']['rms_mm']:.2f} mm, {row['seconds']:.0f} s")
+                say(f"table 1: {v} view(s) subject {s}: femur {row['femur']['rms_mm']:.2f} mm (knee region "
+                    f"{row['femur']['knee_rms_mm']:.2f}), tibia {row['tibia']['rms_mm']:.2f} mm (knee region "
+                    f"{row['tibia']['knee_rms_mm']:.2f}), {row['seconds']:.0f} s")
                 rows.append(row)
             summary = {}
+            target = TABLE1_TARGETS_MM.get(int(v), 1.0)
             for b in ("femur", "tibia"):
                 r = np.array([row[b]["rms_mm"] for row in rows])
-                summary[b] = {"mean_mm": float(r.mean()), "sd_mm": float(r.std(ddof=1)) if len(r) > 1 else 0.0,
-                              "meets_target": bool(r.mean() <= TABLE1_TARGETS_MM.get(int(v), 1.0))}
+                k = np.array([row[b]["knee_rms_mm"] for row in rows])
+                sd = (lambda a: float(a.std(ddof=1)) if len(a) > 1 else 0.0)
+                summary[b] = {"mean_mm": float(r.mean()), "sd_mm": sd(r), "meets_target": bool(r.mean() <= target),
+                              "knee_mean_mm": float(k.mean()), "knee_sd_mm": sd(k),
+                              "knee_meets_target": bool(k.mean() <= target)}
             summary["seconds_mean"] = float(np.mean([row["seconds"] for row in rows]))
             out["views"][str(v)] = {"rows": rows, "summary": summary}
         if timing_frames:
@@ -600,26 +607,29 @@ def format_table(report: dict) -> str:
                                                                     cal["edge_offset_px"].items()) + f" ({where})")
         lines.append("")
         views = sorted(t1["views"])
-        head = "| subject |" + "".join(f" femur {v}-plane mm | tibia {v}-plane mm | s |" for v in
-                                       [("single" if v == "1" else "bi") for v in views])
-        lines += [head, "|---|" + "---|---|---|" * len(views)]
+        kinds = [("single" if v == "1" else "bi") for v in views]
+        head = "| subject |" + "".join(f" femur {k}-plane mm | tibia {k}-plane mm | s |" for k in kinds)
+        sub = "| (whole bone / knee region) |" + " | | |" * len(views)
+        lines += [head, "|---|" + "---|---|---|" * len(views), sub]
+        both = (lambda e: f"{e['rms_mm']:.2f} / {e['knee_rms_mm']:.2f}")
         for i, s in enumerate(t1["subjects"]):
             cells = []
             for v in views:
                 r = t1["views"][v]["rows"][i]
-                cells.append(f" {r['femur']['rms_mm']:.2f} | {r['tibia']['rms_mm']:.2f} | {r['seconds']:.0f} |")
+                cells.append(f" {both(r['femur'])} | {both(r['tibia'])} | {r['seconds']:.0f} |")
             lines.append(f"| {s} |" + "".join(cells))
         cells = []
         for v in views:
             sm = t1["views"][v]["summary"]
-            cells.append(f" {sm['femur']['mean_mm']:.2f} ± {sm['femur']['sd_mm']:.2f} | "
-                         f"{sm['tibia']['mean_mm']:.2f} ± {sm['tibia']['sd_mm']:.2f} | {sm['seconds_mean']:.0f} |")
+            cells.append("".join(f" {sm[b]['mean_mm']:.2f} ± {sm[b]['sd_mm']:.2f} / {sm[b]['knee_mean_mm']:.2f} ± "
+                                 f"{sm[b]['knee_sd_mm']:.2f} |" for b in ("femur", "tibia")) + f" {sm['seconds_mean']:.0f} |")
         lines.append("| mean ± SD |" + "".join(cells))
         for v in views:
             sm = t1["views"][v]["summary"]
             target = t1["targets_mm"].get(int(v), t1["targets_mm"].get(str(v)))
-            ok = "met" if sm["femur"]["meets_target"] and sm["tibia"]["meets_target"] else "MISSED"
-            lines.append(f"target {v} view(s): mean <= {target} mm per bone: {ok}")
+            for label, key in (("whole bone", "meets_target"), ("knee region, the paper's protocol", "knee_meets_target")):
+                ok = "met" if sm["femur"][key] and sm["tibia"][key] else "MISSED"
+                lines.append(f"target {v} view(s), {label}: mean <= {target} mm per bone: {ok}")
         lines += ["", "first pass (mean shape; biplane: scaled by the seeds' fitted scale) and final reconstruction, "
                       "placed bone vs truth, world RMS mm median / max over the frames (no superimposition); size: centroid "
                   "size of the reconstruction over the truth's:", "",
@@ -639,7 +649,8 @@ def format_table(report: dict) -> str:
             tr = t1["timing_run"]
             lines.append(f"{tr['frames']}-frame two-bone single-plane run (subject {tr['subject']}): {tr['seconds']:.0f} s "
                          f"(target {TIMING_TARGET_S:.0f} s; femur {tr['femur']['rms_mm']:.2f} mm, tibia "
-                         f"{tr['tibia']['rms_mm']:.2f} mm)")
+                         f"{tr['tibia']['rms_mm']:.2f} mm; knee region {tr['femur']['knee_rms_mm']:.2f} / "
+                         f"{tr['tibia']['knee_rms_mm']:.2f} mm)")
     machine = report["machine"]
     header = [f"shape benchmark: {machine['cpu_count']} CPUs, {machine['platform']}, {report['runs']} runs, "
               f"{report.get('seconds', 0):.0f} s in all"]

@@ -216,7 +216,8 @@ def cmd_reconstruct(args) -> int:
     parts = []
     for b in bones:
         ev = report["bones"][b].get("evaluation")
-        parts.append(f"{b}" + (f" RMS {ev['rms_mm']:.2f} mm (mean shape {ev['mean_shape_rms_mm']:.2f})" if ev else ""))
+        parts.append(f"{b}" + (f" RMS {ev['rms_mm']:.2f} mm (mean shape {ev['mean_shape_rms_mm']:.2f})" if ev and "rms_mm" in ev else "")
+                     + (f", knee region {ev['knee_rms_mm']:.2f} mm" if ev and "knee_rms_mm" in ev else ""))
     print(f"wrote {args.out}: {report['method']} reconstruction of {', '.join(parts)} from {len(report['frames'])} "
           f"frame(s) in {report['timings_s']['total']:.1f} s")
     return 0
@@ -566,9 +567,9 @@ def _lsd(study, bones, models, views, init):
 # ---------------------------------------------------------------------------------------------
 # The command
 # ---------------------------------------------------------------------------------------------
-def _evaluation(rec_vertices, true_mesh, mean_vertices) -> dict:
+def _evaluation(rec_vertices, true_mesh, mean_vertices, bone: str) -> dict:
     from recon.shape_data import apply_transform, similarity_transform, surface_rms
-    from recon.shape_metrics import p2s_stats
+    from recon.shape_metrics import KNEE_END, PAPER_KNEE_EXTENT_MM, knee_region_rms, p2s_stats
 
     t = true_mesh.vertices
     if len(rec_vertices) != len(t):
@@ -578,11 +579,19 @@ def _evaluation(rec_vertices, true_mesh, mean_vertices) -> dict:
     mm = similarity_transform(mean_vertices, t)
     p2s = p2s_stats(aligned, t, true_mesh.faces)
     size = (lambda v: float(np.sqrt(np.mean(np.sum((v - v.mean(axis=0)) ** 2, axis=1)))))
-    return {"rms_mm": surface_rms(aligned, t), "mean_shape_rms_mm": surface_rms(apply_transform(mm, mean_vertices), t),
-            "size_ratio": size(np.asarray(rec_vertices, float)) / size(np.asarray(t, float)),
-            "p2s_mm": {k: float(v) for k, v in p2s.items() if np.isscalar(v)},
-            "note": "eq. 19 over corresponding vertices after rigid superimposition (size kept); size_ratio: centroid "
-                    "size (RMS distance of the vertices from their centroid) of the reconstruction over the truth's"}
+    out = {"rms_mm": surface_rms(aligned, t), "mean_shape_rms_mm": surface_rms(apply_transform(mm, mean_vertices), t),
+           "size_ratio": size(np.asarray(rec_vertices, float)) / size(np.asarray(t, float)),
+           "p2s_mm": {k: float(v) for k, v in p2s.items() if np.isscalar(v)},
+           "note": "eq. 19 over corresponding vertices after rigid superimposition (size kept); size_ratio: centroid "
+                   "size (RMS distance of the vertices from their centroid) of the reconstruction over the truth's"}
+    if bone in KNEE_END:  # the KPCA paper's region: its CT covered 120 mm either side of the joint
+        out["knee_rms_mm"], n = knee_region_rms(rec_vertices, t, bone)
+        out["knee_mean_shape_rms_mm"], _ = knee_region_rms(mean_vertices, t, bone)
+        out["knee_region"] = {"extent_mm": PAPER_KNEE_EXTENT_MM, "joint_end": KNEE_END[bone], "n_vertices": n,
+                              "note": "eq. 19 over the true bone's vertices within 120 mm of the joint along its "
+                                      "long axis (the paper's CT range: distal femur, proximal tibia), after rigid "
+                                      "superimposition of those vertices (size kept)"}
+    return out
 
 
 def _pose_error_summary(study, poses, bones, vertices) -> dict:
@@ -744,7 +753,7 @@ def run_reconstruct(study_path, out, *, bones=("femur", "tibia"), method: str = 
                 tm = study.folder / "evaluation" / f"{b}_true.ply"
                 if tm.is_file():
                     entry["evaluation"] = _evaluation(meshes[b].vertices, load_mesh(tm),
-                                                      templates[b].vertices[: models[b].n_bone_vertices])
+                                                      templates[b].vertices[: models[b].n_bone_vertices], b)
             report["bones"][b] = entry
         pose_json = {}
         for f in sorted(poses):
@@ -782,12 +791,13 @@ def _markdown(report: dict) -> str:
     lines = [f"# fluorokin reconstruct: {report['method']}", "",
              f"study `{report['study']}`, {report['views']} view(s), {len(report['frames'])} frame(s)"
              + (f", left out {report['frames_left_out']}" if report["frames_left_out"] else ""), "",
-             "| bone | vertices | RMS mm (eq. 19) | mean shape RMS mm | p2s mean mm |", "|---|---|---|---|---|"]
+             "| bone | vertices | RMS mm (eq. 19) | mean shape RMS mm | knee region RMS mm (paper's ±120 mm) | "
+             "p2s mean mm |", "|---|---|---|---|---|---|"]
     for b, e in report["bones"].items():
         ev = e.get("evaluation") or {}
         f = (lambda v: f"{v:.2f}" if isinstance(v, (int, float)) else "-")
         lines.append(f"| {b} | {e['n_vertices']} | {f(ev.get('rms_mm'))} | {f(ev.get('mean_shape_rms_mm'))} | "
-                     f"{f((ev.get('p2s_mm') or {}).get('mean'))} |")
+                     f"{f(ev.get('knee_rms_mm'))} | {f((ev.get('p2s_mm') or {}).get('mean'))} |")
     pe = report.get("pose_errors")
     if pe:
         lines += ["", "| placed bone vs truth | bone | world RMS mm median / max | centroid in-plane mm median / max | "

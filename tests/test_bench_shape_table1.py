@@ -56,12 +56,15 @@ def test_table1_calibrates_the_edge_offset_on_another_subject_and_uses_it(popula
     assert [o.edge_offset_px for o in used] == [cal["edge_offset_px"]]  # the evaluated run used it
     (row,) = t1["views"]["1"]["rows"]
     for b in ("femur", "tibia"):
-        assert row[b]["rms_mm"] > 0 and 0.5 < row[b]["size_ratio"] < 1.5
+        assert row[b]["rms_mm"] > 0 and 0.5 < row[b]["size_ratio"] < 1.5 and row[b]["knee_rms_mm"] > 0
+        sm = t1["views"]["1"]["summary"][b]
+        assert sm["knee_mean_mm"] == pytest.approx(row[b]["knee_rms_mm"]) and isinstance(sm["knee_meets_target"], bool)
     report = {"machine": {"cpu_count": 2, "platform": "test"}, "runs": 1, "shape_models": {}, "results": {},
               "library_versions": {},
               "table1": t1}
     text = bench_shape.format_table(report)
     assert "edge offset, 1 view(s): femur" in text and "calibrated on subject 147" in text
-    assert "size femur / tibia" in text
+    assert "size femur / tibia" in text and "(whole bone / knee region)" in text
+    assert "target 1 view(s), knee region, the paper's protocol: mean <= 1.0 mm per bone" in text
     with pytest.raises(ValueError, match="not evaluated"):  # the calibration never uses an evaluated subject
         bench_shape.table1(population, [26], frames=3, views=(1,), timing_frames=0, calibration_subject=26)

@@ -68,7 +68,10 @@ def test_synth_folder_reconstruction_writes_meshes_poses_and_report(tmp_path, sy
         ev = report["bones"][b]["evaluation"]
         print(b, ev["mean_shape_rms_mm"], "->", ev["rms_mm"])
         assert ev["rms_mm"] < ev["mean_shape_rms_mm"]  # accuracy: tests/test_reconstruct.py and the benchmark
-    assert "RMS mm" in (out / "report.md").read_text()
+        # the paper's region (120 mm from the joint): part of the bone, scored on its own superimposition
+        assert 0 < ev["knee_rms_mm"] and 100 < ev["knee_region"]["n_vertices"] < population[b].n_vertices
+        assert ev["knee_region"]["joint_end"] == {"femur": "distal", "tibia": "proximal"}[b]
+    assert "RMS mm" in (out / "report.md").read_text() and "knee region RMS" in (out / "report.md").read_text()
     # the first pass: every frame a seed here (4 frames, 6 seeds), the size from the seeds' depths
     assert report["tracking"]["seed_frames"] == [0, 1, 2, 3]
     assert set(report["size_from_seeds"]["bones"]) == {"femur", "tibia"}

@@ -6,6 +6,8 @@ import json
 import numpy as np
 import pytest
 import trimesh
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from recon.mesh import SurfaceMesh
@@ -120,3 +122,45 @@ def test_bench_shape_report_small(population, tmp_path, monkeypatch, capsys):
     assert seen["runs"] == 1 and seen["parts"] == ("3d",)
     assert json.loads((tmp_path / "cli.json").read_text())["benchmark"] == "shape"
     assert "Laplacian template deformation" in capsys.readouterr().out
+
+
+def _rod(length_mm=400.0, n=801):
+    """Points along a bone-like rod on +y (model frame: y superior) with a little girth."""
+    y = np.linspace(0.0, length_mm, n)
+    a = np.linspace(0.0, 40 * np.pi, n)
+    return np.column_stack([10 * np.cos(a), y, 10 * np.sin(a)])
+
+
+def test_knee_region_is_the_papers_120_mm_at_each_bones_knee_end():
+    from recon.shape_metrics import knee_region
+
+    v = _rod()
+    femur = knee_region(v, "femur")  # distal end: y = 0
+    tibia = knee_region(v, "tibia")  # proximal end: y = 400
+    assert femur.sum() == tibia.sum() == 241  # 0..120 mm at 0.5 mm spacing
+    assert v[femur, 1].max() == pytest.approx(120.0) and v[tibia, 1].min() == pytest.approx(280.0)
+    assert knee_region(v, "femur", extent_mm=60.0).sum() == 121
+    with pytest.raises(ValueError, match="patella"):
+        knee_region(v, "patella")
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.floats(-0.05, 0.05), st.floats(0.0, 2 * np.pi), st.floats(-50, 50))
+def test_knee_region_rms_ignores_the_shaft_and_any_rigid_motion(stretch, angle, shift):
+    """A shaft stretched beyond the knee region leaves the knee-region RMS at 0 whatever the rigid pose;
+    the whole-bone eq. 19 sees the stretch."""
+    from recon.shape_data import similarity_transform
+    from recon.shape_metrics import knee_region_rms
+
+    truth = _rod()
+    rec = truth.copy()
+    beyond = rec[:, 1] > 150.0  # the femur's shaft, outside its knee region
+    rec[beyond, 1] = 150.0 + (rec[beyond, 1] - 150.0) * (1 + stretch)
+    moved = apply_transform(np.vstack([np.hstack([Rotation.from_rotvec([0, 0, angle]).as_matrix(), [[shift], [0], [0]]]),
+                                       [0, 0, 0, 1]]), rec)
+    rms, n = knee_region_rms(moved, truth, "femur")
+    assert n == 241 and rms < 1e-6
+    whole = surface_rms(apply_transform(similarity_transform(moved, truth), moved), truth)
+    assert whole >= 0.0 and (abs(stretch) < 1e-3 or whole > 0.1)
+    with pytest.raises(ValueError, match="correspondence"):
+        knee_region_rms(moved[:-1], truth, "femur")
