@@ -90,7 +90,7 @@ def knee_region(true_vertices, bone: str, extent_mm: float = PAPER_KNEE_EXTENT_M
 
     ``true_vertices`` (N, 3) mm in the bone's anatomical model frame (``superior`` its long axis,
     +y); the joint level is the bone's extreme vertex at its knee end (:data:`KNEE_END`: the
-    femur's most distal condyle point, the tibia's highest plateau point). The KPCA paper's models
+    femur's most distal condyle point, the tibia's highest point, the intercondylar eminence). The KPCA paper's models
     and accuracy cover this region only (:data:`PAPER_KNEE_EXTENT_MM` either side of the joint)."""
     if bone not in KNEE_END:
         raise ValueError(f"no knee end known for bone {bone!r} (known: {', '.join(KNEE_END)})")
