@@ -149,6 +149,7 @@ __all__ = [
 ]
 
 STRATEGIES = ("joint", "alternate")
+EDGE_OFFSET_MODELS = ("constant", "profile")
 SHAPE_OPTIMISERS = ("gn", "pattern")
 
 
@@ -399,6 +400,32 @@ class ReconstructionOptions:
         (``depth_anchors``): a bone of an anchored frame costs ``weight * ((|p| - d) / sd)^2``
         (frame-averaged like the edge term) for a distance ``|p|`` from the source off the
         anchored ``d`` by ``|p| - d`` mm; 0 weight: no anchors.
+    neighbour_sweep : ("joint") before every joint round after the first, each shape frame is
+        re-registered from its neighbour's pose -- each bone alone from the neighbour's (femur
+        and tibia move differently between frames), then both -- with the quick tracking
+        schedule, forward then backward, keeping a pose only where the frame's cost with its
+        depth anchors falls (``_Driver.sweep``). It is for runs of frames the first pass
+        tracked into another minimum whose cost does not stand out as an outlier. Measured
+        (single plane, held-out subject 230, 60 frames): the tibia sat 12-17 deg and 50-75 mm
+        off over the flexed frames 39-58 and the cost at the true shape and poses (0.050) was
+        *below* the result's (0.062): a search problem; registered from its neighbour, frame
+        40's tibia cost 0.092 -> 0.028; with the sweep the tibia 4.72 -> 0.72 mm (about 25 s of
+        sweep over 32 frames). ``None`` (default): on for one view, off for two (:meth:`sweep_for`;
+        biplane the depth is seen and the sweep, with the profile offsets, made Table 1 worse).
+        Table 1 single plane (5 subjects, 60 frames) with the constant offsets: tibia mean 2.42 ->
+        1.41 mm, femur 1.04 -> 1.38 mm (its poses better, its size not: see ``edge_offset_model``).
+    edge_offset_model : "constant" (``edge_offset_px`` along the whole outline) or "profile"
+        (attenuated bone: before each joint round every shape frame's per-point
+        offsets are predicted at the current shape and poses, :meth:`recon.costs.FrameCost.fix_edge_offsets`,
+        the edge lying further in where the ray skims a thin ridge; :mod:`recon.edge_offsets`).
+        Measured (single plane, subject 26, 60 frames, the joint stage started at the true
+        shape and poses): with the constant the femur walks to 2.45 mm (tibia 0.71 mm), with
+        the profile it stays at 0.96 mm (tibia 0.29 mm): the constant biases the cost. ``None``
+        (default): "profile" for one view, "constant" for two (:meth:`edge_offset_model_for`).
+        Table 1 single plane with the sweep: femur 1.38 -> 0.95 mm, tibia 1.41 -> 1.87 mm (the
+        tibia's size is what varies: 0.975-1.021); biplane (with the sweep) femur 0.17 / 1.07 /
+        0.26 / 3.04 mm against 0.20 / 0.29 / 0.49 / 2.07 for subjects 26 / 147 / 163 / 198, at
+        2-3x the time: off there.
     """
 
     strategy: str = "joint"
@@ -424,6 +451,8 @@ class ReconstructionOptions:
     max_shape_frames: int = 30
     depth_anchor_sd_mm: float = 2.0
     depth_anchor_weight: float = 1e-3
+    neighbour_sweep: bool | None = None
+    edge_offset_model: str | None = None
 
     def __post_init__(self):
         if self.strategy not in STRATEGIES:
@@ -442,6 +471,8 @@ class ReconstructionOptions:
         if not (self.depth_anchor_sd_mm > 0) or not (self.depth_anchor_weight >= 0):
             raise ValueError(f"depth_anchor_sd_mm must be > 0 and depth_anchor_weight >= 0, got "
                              f"{self.depth_anchor_sd_mm} and {self.depth_anchor_weight}")
+        if self.edge_offset_model is not None and self.edge_offset_model not in EDGE_OFFSET_MODELS:
+            raise ValueError(f"edge_offset_model must be one of {EDGE_OFFSET_MODELS}, got {self.edge_offset_model!r}")
         offsets = self.edge_offset_px.values() if isinstance(self.edge_offset_px, Mapping) else [self.edge_offset_px]
         if not all(isinstance(o, (int, float, np.floating)) and math.isfinite(o) for o in offsets):
             raise ValueError(f"edge_offset_px must be a finite number of pixels or a mapping bone -> px, got "
@@ -452,6 +483,18 @@ class ReconstructionOptions:
         if self.prior_weight is not None:
             return float(self.prior_weight)
         return 6e-3 if int(n_views) == 1 else 6e-5
+
+    def sweep_for(self, n_views: int) -> bool:
+        """Whether the joint rounds sweep neighbour poses for ``n_views`` cameras (see ``neighbour_sweep``)."""
+        if self.neighbour_sweep is not None:
+            return bool(self.neighbour_sweep)
+        return int(n_views) == 1
+
+    def edge_offset_model_for(self, n_views: int) -> str:
+        """The edge-offset model for ``n_views`` cameras (see ``edge_offset_model``)."""
+        if self.edge_offset_model is not None:
+            return self.edge_offset_model
+        return "profile" if int(n_views) == 1 else "constant"
 
     def truncations_for(self, n_views: int) -> tuple:
         """The shape stage's truncations (px) for ``n_views`` cameras (see ``truncations_px``)."""
@@ -545,10 +588,13 @@ class _SequenceCost:
         self.prior_mean = np.zeros(self.n_shape)  # the prior's centre (standardised coefficients)
         self.edge_offsets = options.edge_offsets_for(names)
         self.anchors: dict = {}  # frame -> [(bone index, model point (3,), distance from the source mm)]
+        self.offset_fields: dict = {}  # frame -> FrameCost.edge_offset_fields (edge_offset_model="profile")
         n_views = len(next(iter(views.values()))) if views else 1
         self.taus = options.truncations_for(n_views)
         self.prior_per_frame = options.prior_for(n_views)
         self.final_tau = float(self.taus[-1])
+        self.sweep = options.sweep_for(n_views)
+        self.edge_offset_model = options.edge_offset_model_for(n_views)
 
     @property
     def prior_w(self) -> float:
@@ -571,9 +617,24 @@ class _SequenceCost:
 
     def frame_cost(self, z, frame, tau):
         meshes, collision = self.meshes(z)
-        return FrameCost(meshes, self.views[frame], tau, weights=self.weights, spacing_px=self.o.spacing_px,
+        cost = FrameCost(meshes, self.views[frame], tau, weights=self.weights, spacing_px=self.o.spacing_px,
                          collision=collision, contour=self.o.contour, edge_offset_px=self.edge_offsets,
                          polarity=self.o.polarity)
+        if frame in self.offset_fields:
+            cost.edge_offset_fields = self.offset_fields[frame]
+        return cost
+
+    def fix_offsets(self, z, poses, frames) -> None:
+        """``edge_offset_model="profile"``: per frame, the per-point edge offsets predicted at the shape
+        ``z`` and ``poses`` (:meth:`recon.costs.FrameCost.fix_edge_offsets`), kept for every cost of
+        those frames until fixed again (looked up by the nearest model point, so they follow the
+        shape); ``"constant"``: nothing."""
+        self.offset_fields = {}
+        if self.edge_offset_model != "profile":
+            return
+        for f in frames:
+            self.offset_fields[f] = self.frame_cost(z, f, self.final_tau).fix_edge_offsets(
+                [_state(poses[f][n]) for n in self.names])
 
     def evaluate(self, z, states: dict, tau: float, *, jacobian: bool, pose_jacobian: bool = False):
         """Total cost and, with ``jacobian``, per frame ``(r, Jz, Jp)``."""
@@ -803,6 +864,60 @@ class _Driver:
                 good.append(f)
         self.seq.active = [f for f in frames if costs[f] <= limit] or list(frames)
         self.left_out = sorted(set(self.left_out) | {f for f in frames if f not in self.seq.active})
+        return poses
+
+    # -- neighbour sweep ---------------------------------------------------------------------
+    def frame_total(self, z, f, per, tau) -> float:
+        """Frame ``f``'s cost with its depth anchors (the terms the joint stage minimises for it)."""
+        cost = self.seq.frame_cost(z, f, tau)
+        states = [_state(per[n]) for n in self.names]
+        c = cost.linearise(states, jacobian=False).cost
+        ra, _ = self.seq._anchor_rows(f, per, cost, False)
+        return c + (float(ra @ ra) if len(ra) else 0.0)
+
+    def sweep(self, z, poses, frames=None):
+        """Each frame re-registered from its neighbour's pose (quick tracking schedule), forward then
+        backward over ``frames``; the new pose is kept where the frame's cost (with its depth anchors)
+        falls. A run of frames that the first pass tracked into another minimum (single plane: the
+        tibia rotated 12-16 deg and 50-75 mm off in depth over the flexed frames of subject 230)
+        costs more than its neighbours' pose, carried along the run, gives it
+        (:attr:`ReconstructionOptions.neighbour_sweep`)."""
+        from .register import register_frame
+
+        frames = sorted(self.seq.active if frames is None else frames)
+        if len(frames) < 2:
+            return poses
+        t = time.perf_counter()
+        tau = self.seq.final_tau
+        self.seq.offset_fields = {}  # per-point offsets belong to the poses they were fixed at
+        meshes, _ = self.seq.meshes(z)
+        named = dict(zip(self.names, meshes))
+        opts = self.o.tracking_options()
+        poses = {f: dict(p) for f, p in poses.items()}
+        costs = {f: self.frame_total(z, f, poses[f], tau) for f in frames}
+        moved = 0
+        # starts: each bone alone from the neighbour's pose (the other keeps its own: femur and tibia
+        # move differently between frames), then both
+        swaps = [[n] for n in self.names] + ([list(self.names)] if len(self.names) > 1 else [])
+        for order in (frames, frames[::-1]):
+            for prev, f in zip(order[:-1], order[1:]):
+                best = None
+                for swap in swaps:
+                    self.check(z, poses)
+                    start = {n: (poses[prev][n] if n in swap else poses[f][n]) for n in self.names}
+                    try:
+                        res = register_frame(named, self.seq.views[f], start, options=opts, cancel=self.cancel)
+                    except ValueError:  # that start puts a bone out of view
+                        continue
+                    per = {n: res.poses[n] for n in self.names}
+                    c = self.frame_total(z, f, per, tau)
+                    if best is None or c < best[0]:
+                        best = (c, per)
+                if best is not None and best[0] < costs[f] * (1.0 - 1e-3):
+                    costs[f], poses[f] = best
+                    moved += 1
+        self.timings["sweep"] = self.timings.get("sweep", 0.0) + time.perf_counter() - t
+        self.swept = getattr(self, "swept", 0) + moved
         return poses
 
     # -- the frames not in the shape stage ----------------------------------------------------
@@ -1049,8 +1164,14 @@ def reconstruct_sequence(models: Mapping, views: Mapping, init_poses: Mapping, *
         t = time.perf_counter()
         if options.strategy == "joint":
             if rnd > 0:  # re-register every shape frame with the new shape (escapes per-frame local minima)
+                if drv.seq.sweep:
+                    poses = drv.sweep(z, poses, shape_frames)
                 poses, flags = drv.stage1(z, poses, first=False, frames=shape_frames)
                 poses = drv.screen(z, poses, frames=shape_frames)
+            if drv.seq.edge_offset_model == "profile":
+                tp = time.perf_counter()
+                drv.seq.fix_offsets(z, poses, drv.seq.active)
+                drv.timings["edge_offsets"] = drv.timings.get("edge_offsets", 0.0) + time.perf_counter() - tp
             for tau in taus:
                 z, poses, cost, terms, conv = drv.lm(z, poses, tau, with_poses=True, label=f"joint round {rnd + 1}")
             drv.timings["joint"] += time.perf_counter() - t
