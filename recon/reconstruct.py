@@ -122,6 +122,19 @@ upper bounds; CPU times in brackets)
   31 % off along the size/depth valley), 2.01 mm with them (the re-check then finds the seeds'
   depths held: scale 1.0000).
 
+* Single plane, the remaining failures (helper measurement, 2 shared cores, 60 frames): subject 230's tibia
+  (4.7-6.1 mm, 4-5 % small) was a *search* problem -- the cost at the true shape and poses was below the
+  result's; the first pass had tracked the tibia into another minimum over the flexed frames -- fixed by
+  the neighbour sweep (``neighbour_sweep``: 0.72 mm). Subject 26's femur (2.2-2.5 mm with the sweep) was a
+  *biased* cost: started at the truth the joint stage walked to 2.45 mm with the constant edge offset,
+  stayed at 0.96 mm with the per-point profile (``edge_offset_model``). Table 1 single plane, whole bone,
+  subjects 26/147/163/198/230: before femur 0.98 0.88 1.36 0.34 1.63 (mean 1.04), tibia 0.74 0.60 2.43
+  2.19 6.12 (2.42); with both femur 1.20 0.44 1.33 0.93 0.85 (0.95), tibia 0.43 1.17 3.17 2.43 2.15 (1.87);
+  knee region femur 0.42, tibia 0.69 mm. The tibia's size still varies (0.975-1.021): for 163, started at
+  the truth with the profile fixed there the tibia stays at 1.0 mm at a lower cost than the result's 2.7 mm
+  (a search problem again) but neither a restart from the seeds' scaled mean nor mode 0 +/- 0.5 SD (poses
+  kept) reaches it.
+
 Viewer / API seam: ``reconstruct_sequence(models, views, init_poses, options=..., callback=...,
 cancel=...) -> ReconstructionResult`` -- models ``{bone: ShapeModel}``, views ``{frame:
 [FrameEvidence per camera]}``, init_poses ``{frame: {bone: Pose}}`` (model -> camera 1).
