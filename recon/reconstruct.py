@@ -427,18 +427,22 @@ class ReconstructionOptions:
         biplane the depth is seen and the sweep, with the profile offsets, made Table 1 worse).
         Table 1 single plane (5 subjects, 60 frames) with the constant offsets: tibia mean 2.42 ->
         1.41 mm, femur 1.04 -> 1.38 mm (its poses better, its size not: see ``edge_offset_model``).
-    edge_offset_model : "constant" (``edge_offset_px`` along the whole outline) or "profile"
-        (attenuated bone: before each joint round every shape frame's per-point
-        offsets are predicted at the current shape and poses, :meth:`recon.costs.FrameCost.fix_edge_offsets`,
-        the edge lying further in where the ray skims a thin ridge; :mod:`recon.edge_offsets`).
-        Measured (single plane, subject 26, 60 frames, the joint stage started at the true
-        shape and poses): with the constant the femur walks to 2.45 mm (tibia 0.71 mm), with
-        the profile it stays at 0.96 mm (tibia 0.29 mm): the constant biases the cost. ``None``
-        (default): "profile" for one view, "constant" for two (:meth:`edge_offset_model_for`).
-        Table 1 single plane with the sweep: femur 1.38 -> 0.95 mm, tibia 1.41 -> 1.87 mm (the
-        tibia's size is what varies: 0.975-1.021); biplane (with the sweep) femur 0.17 / 1.07 /
-        0.26 / 3.04 mm against 0.20 / 0.29 / 0.49 / 2.07 for subjects 26 / 147 / 163 / 198, at
-        2-3x the time: off there.
+    edge_offset_model, edge_offset_rounds : "constant" (``edge_offset_px`` along the whole outline) or
+        "profile" (attenuated bone; the default: every reconstruction is of bone): after each
+        joint round, ``edge_offset_rounds`` passes at the final truncation with every shape frame's
+        per-point offsets predicted at the round's shape and poses
+        (:meth:`recon.costs.FrameCost.fix_edge_offsets`: the edge lies further in where the ray skims
+        a thin ridge; :mod:`recon.edge_offsets`), as registration refines its best result
+        (:class:`recon.register.RegistrationOptions`). Measured (single plane, subject 26, 60 frames,
+        the joint stage started at the true shape and poses): with the constant the femur walks to
+        2.45 mm (tibia 0.71 mm), with the profile it stays at 0.96 mm (tibia 0.29 mm): the constant
+        biases the cost. Table 1 (5 held-out subjects, 60 frames, whole-bone RMS, knee region in
+        brackets), biplane: femur 0.95 (0.24) -> 0.68 (0.19) mm, tibia 0.68 (0.33) -> 0.47 (0.22) mm
+        (subject 198's femur 2.07 -> 0.23 mm; the cost at the result halves); single plane with the
+        sweep: femur 1.04 (0.51) -> 1.25 (0.48) mm, tibia 2.42 (0.87) -> 1.29 (0.58) mm against the
+        constant without the sweep. Fixing the offsets *before* each round instead (from the
+        first pass's mean-shape poses) gave biplane femur 3.04 mm on subject 198: the offsets must
+        be predicted where the bone is. It costs 1.5-2x the joint stage's time.
     """
 
     strategy: str = "joint"
@@ -465,7 +469,8 @@ class ReconstructionOptions:
     depth_anchor_sd_mm: float = 2.0
     depth_anchor_weight: float = 1e-3
     neighbour_sweep: bool | None = None
-    edge_offset_model: str | None = None
+    edge_offset_model: str = "profile"  # every reconstruction is of bone (attenuated edges)
+    edge_offset_rounds: int = 2
 
     def __post_init__(self):
         if self.strategy not in STRATEGIES:
@@ -484,7 +489,9 @@ class ReconstructionOptions:
         if not (self.depth_anchor_sd_mm > 0) or not (self.depth_anchor_weight >= 0):
             raise ValueError(f"depth_anchor_sd_mm must be > 0 and depth_anchor_weight >= 0, got "
                              f"{self.depth_anchor_sd_mm} and {self.depth_anchor_weight}")
-        if self.edge_offset_model is not None and self.edge_offset_model not in EDGE_OFFSET_MODELS:
+        if int(self.edge_offset_rounds) < 1:
+            raise ValueError(f"edge_offset_rounds must be >= 1, got {self.edge_offset_rounds}")
+        if self.edge_offset_model not in EDGE_OFFSET_MODELS:
             raise ValueError(f"edge_offset_model must be one of {EDGE_OFFSET_MODELS}, got {self.edge_offset_model!r}")
         offsets = self.edge_offset_px.values() if isinstance(self.edge_offset_px, Mapping) else [self.edge_offset_px]
         if not all(isinstance(o, (int, float, np.floating)) and math.isfinite(o) for o in offsets):
@@ -502,12 +509,6 @@ class ReconstructionOptions:
         if self.neighbour_sweep is not None:
             return bool(self.neighbour_sweep)
         return int(n_views) == 1
-
-    def edge_offset_model_for(self, n_views: int) -> str:
-        """The edge-offset model for ``n_views`` cameras (see ``edge_offset_model``)."""
-        if self.edge_offset_model is not None:
-            return self.edge_offset_model
-        return "profile" if int(n_views) == 1 else "constant"
 
     def truncations_for(self, n_views: int) -> tuple:
         """The shape stage's truncations (px) for ``n_views`` cameras (see ``truncations_px``)."""
@@ -607,7 +608,7 @@ class _SequenceCost:
         self.prior_per_frame = options.prior_for(n_views)
         self.final_tau = float(self.taus[-1])
         self.sweep = options.sweep_for(n_views)
-        self.edge_offset_model = options.edge_offset_model_for(n_views)
+        self.edge_offset_model = options.edge_offset_model
 
     @property
     def prior_w(self) -> float:
@@ -648,6 +649,14 @@ class _SequenceCost:
         for f in frames:
             self.offset_fields[f] = self.frame_cost(z, f, self.final_tau).fix_edge_offsets(
                 [_state(poses[f][n]) for n in self.names])
+
+    def constant_offset_cost(self, z, poses, tau) -> float:
+        """The cost with the constant edge offsets (the per-point fields set aside): one measure across rounds."""
+        fields, self.offset_fields = self.offset_fields, {}
+        try:
+            return self.evaluate(z, poses, tau, jacobian=False)[0]
+        finally:
+            self.offset_fields = fields
 
     def evaluate(self, z, states: dict, tau: float, *, jacobian: bool, pose_jacobian: bool = False):
         """Total cost and, with ``jacobian``, per frame ``(r, Jz, Jp)``."""
@@ -1181,12 +1190,18 @@ def reconstruct_sequence(models: Mapping, views: Mapping, init_poses: Mapping, *
                     poses = drv.sweep(z, poses, shape_frames)
                 poses, flags = drv.stage1(z, poses, first=False, frames=shape_frames)
                 poses = drv.screen(z, poses, frames=shape_frames)
-            if drv.seq.edge_offset_model == "profile":
-                tp = time.perf_counter()
-                drv.seq.fix_offsets(z, poses, drv.seq.active)
-                drv.timings["edge_offsets"] = drv.timings.get("edge_offsets", 0.0) + time.perf_counter() - tp
             for tau in taus:
                 z, poses, cost, terms, conv = drv.lm(z, poses, tau, with_poses=True, label=f"joint round {rnd + 1}")
+            if drv.seq.edge_offset_model == "profile":  # refine the round's result with per-point offsets
+                for i in range(int(options.edge_offset_rounds)):
+                    tp = time.perf_counter()
+                    drv.seq.fix_offsets(z, poses, drv.seq.active)
+                    drv.timings["edge_offsets"] = drv.timings.get("edge_offsets", 0.0) + time.perf_counter() - tp
+                    cost, terms, _ = drv.seq.evaluate(z, poses, taus[-1], jacobian=False)
+                    drv.report(f"joint round {rnd + 1} edge-offset profile {i + 1} (offsets fixed)", z, poses, cost,
+                               terms)
+                    z, poses, cost, terms, conv = drv.lm(z, poses, taus[-1], with_poses=True,
+                                                         label=f"joint round {rnd + 1} edge-offset profile {i + 1}")
             drv.timings["joint"] += time.perf_counter() - t
         else:
             for tau in taus:
@@ -1199,10 +1214,12 @@ def reconstruct_sequence(models: Mapping, views: Mapping, init_poses: Mapping, *
             poses, flags = drv.stage1(z, poses, first=False, frames=shape_frames)
             cost, terms, _ = drv.seq.evaluate(z, poses, taus[-1], jacobian=False)
             drv.report(f"stage 1 round {rnd + 1}", z, poses, cost, terms)
-        if previous - cost < options.tol * max(previous, 1e-12):
+        # the rounds are judged on the constant-offset cost: the profile passes change the cost function
+        yardstick = drv.seq.constant_offset_cost(z, poses, taus[-1])
+        if previous - yardstick < options.tol * max(previous, 1e-12):
             converged = True
             break
-        previous = cost
+        previous = yardstick
     poses = drv.pose_rest(z, poses, [f for f in frames if f not in drv.seq.active])
     res = drv.result(z, poses, cost, terms, converged=converged)
     res.flags = flags

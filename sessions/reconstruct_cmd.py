@@ -5,7 +5,7 @@
     fluorokin reconstruct STUDY --bones femur,tibia --method kpca|pca|lsd --out DIR
         [--strategy joint|alternate] [--shape-optimiser gn|pattern] [--components K] [--sigma MM]
         [--frames RANGES] [--accept-all] [--shape-frames N] [--seeds N] [--edge-offset-px PX|BONE=PX,...]
-        [--progress]
+        [--edge-offset-model constant|profile] [--progress]
 
 STUDY is a session study (``study.sqlite``; only its ACCEPTED frames feed the
 reconstruction, each from its accepted pose) or a ``fluorokin synth`` folder. A synth folder
@@ -130,6 +130,10 @@ def add_reconstruct_parser(subparsers) -> None:
                    help="edge-bias correction of the images, px inward: one number or per bone, e.g. "
                         "femur=1.25,tibia=1.25 (a property of the modality: `fluorokin bench pose` / `bench shape` "
                         "calibrate it; default 0.5, measured on real implant frames)")
+    p.add_argument("--edge-offset-model", dest="edge_offset_model", choices=("constant", "profile"), default=None,
+                   help="the edge offset at every outline point (constant) or the constant plus the per-point "
+                        "variation predicted from the bone's thickness along each ray (profile: attenuated bone; "
+                        "default: profile, for bone)")
     p.add_argument("--progress", action="store_true", help="print progress on stderr")
     p.set_defaults(func=cmd_reconstruct)
 
@@ -203,6 +207,8 @@ def cmd_reconstruct(args) -> int:
         extra["max_shape_frames"] = args.shape_frames
     if getattr(args, "edge_offset_px", None) is not None:
         extra["edge_offset_px"] = parse_edge_offset(args.edge_offset_px, bones)
+    if getattr(args, "edge_offset_model", None) is not None:
+        extra["edge_offset_model"] = args.edge_offset_model
     if extra:
         from recon.reconstruct import ReconstructionOptions
 
@@ -724,6 +730,7 @@ def run_reconstruct(study_path, out, *, bones=("femur", "tibia"), method: str = 
                   "strategy": strategy if method != "lsd" else None,
                   "imported_synthetic": bool(imported), "history": history, "shape_frames": shape_frames,
                   "edge_offset_px": opts.edge_offset_px,
+                  "edge_offset_model": opts.edge_offset_model,
                   "frames_not_reposed": unposed}
         if tracking is not None:
             report["tracking"] = tracking

@@ -185,3 +185,19 @@ def test_the_papers_alternation_with_pattern_search_lowers_the_cost(sequence):
     assert polls and all(p.shape_params is not None for p in polls)
     assert min(p.cost for p in polls) < log.reports[0].cost  # the first report: the start (mean shape)
     assert any(np.any(z != 0) for z in res.z.values())
+
+
+@pytest.mark.network
+def test_the_profile_edge_offset_model_refines_the_joint_stage(sequence):
+    """``edge_offset_model="profile"``: per-point offsets fixed at the joint stage's result, then more
+    passes at the final truncation; the reconstruction stays as accurate as with the constant."""
+    opts = ReconstructionOptions(edge_offset_model="profile", edge_offset_rounds=1)
+    res = reconstruct_sequence(sequence["models"], sequence["views"], sequence["init"], options=opts)
+    stages = [h["stage"] for h in res.history]
+    fixed = stages.index("joint round 1 edge-offset profile 1 (offsets fixed)")
+    assert fixed > max(i for i, s in enumerate(stages) if s.startswith("joint round 1 trunc 3px"))
+    for b, model in sequence["models"].items():
+        true = sequence["true"][b].vertices
+        assert _rms(res.meshes[b].vertices, true) < 0.2 * _rms(model.template.vertices[: len(true)], true)
+    with pytest.raises(ValueError, match="edge_offset_model"):
+        ReconstructionOptions(edge_offset_model="ridge")

@@ -255,12 +255,13 @@ def test_reconstruct_study_single_plane_takes_the_size_from_the_seeds(tmp_path, 
 
 
 @pytest.mark.network
-def test_edge_offset_flag_reaches_the_reconstruction(tmp_path, synth_single):
+def test_edge_offset_flags_reach_the_reconstruction(tmp_path, synth_single):
     out = tmp_path / "out"
     assert main(["reconstruct", str(synth_single), "--out", str(out), "--seeds", "2", "--shape-frames", "2",
-                 "--edge-offset-px", "femur=1.25,tibia=1.3"]) == 0
+                 "--edge-offset-px", "femur=1.25,tibia=1.3", "--edge-offset-model", "profile"]) == 0
     report = json.loads((out / "report.json").read_text())
-    assert report["edge_offset_px"] == {"femur": 1.25, "tibia": 1.3}
+    assert report["edge_offset_px"] == {"femur": 1.25, "tibia": 1.3} and report["edge_offset_model"] == "profile"
+    assert any("edge-offset profile 1 (offsets fixed)" in h["stage"] for h in report["history"])
 
 
 @pytest.mark.parametrize("value, message", [

@@ -81,10 +81,10 @@ def test_the_sweep_brings_a_frame_out_of_its_wrong_minimum(still_knee):
 @pytest.mark.network
 def test_the_profile_edge_offsets_are_fixed_per_round_and_keep_the_answer(still_knee):
     opts = ReconstructionOptions(max_iterations=3, outlier_factor=1e9, outlier_min_cost=1e9, prior_weight=6e-3,
-                                 edge_offset_model="profile", edge_offset_px=1.3)
+                                 edge_offset_model="profile")
     res = reconstruct_sequence(still_knee["models"], still_knee["views"], still_knee["init"], options=opts,
                                stage1=False)
-    assert res.timings.get("edge_offsets", 0.0) > 0.0  # fixed before each joint round
+    assert res.timings.get("edge_offsets", 0.0) > 0.0  # fixed after each joint round, then refined
     errors = [_rotation_error_deg(res.poses[f]["tibia"], still_knee["true"]["tibia"]) for f in range(3)]
     print("tibia rotation errors (deg)", np.round(errors, 1))
     assert max(errors) < 10.0
@@ -93,7 +93,9 @@ def test_the_profile_edge_offsets_are_fixed_per_round_and_keep_the_answer(still_
 def test_the_edge_offset_model_is_checked():
     with pytest.raises(ValueError, match="edge_offset_model"):
         ReconstructionOptions(edge_offset_model="ridge")
-    opts = ReconstructionOptions()  # the defaults per view count: one view sweeps and uses the profile
+    opts = ReconstructionOptions()  # the defaults: one view sweeps; every reconstruction (bone) uses the profile
     assert opts.sweep_for(1) and not opts.sweep_for(2)
-    assert (opts.edge_offset_model_for(1), opts.edge_offset_model_for(2)) == ("profile", "constant")
+    assert opts.edge_offset_model == "profile"
+    with pytest.raises(ValueError, match="edge_offset_rounds"):
+        ReconstructionOptions(edge_offset_rounds=0)
     assert not ReconstructionOptions(neighbour_sweep=False).sweep_for(1)
