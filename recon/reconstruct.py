@@ -130,7 +130,9 @@ upper bounds; CPU times in brackets)
   stayed at 0.96 mm with the per-point profile (``edge_offset_model``). Table 1 single plane, whole bone,
   subjects 26/147/163/198/230: before femur 0.98 0.88 1.36 0.34 1.63 (mean 1.04), tibia 0.74 0.60 2.43
   2.19 6.12 (2.42); with both femur 1.20 0.44 1.33 0.93 0.85 (0.95), tibia 0.43 1.17 3.17 2.43 2.15 (1.87);
-  knee region femur 0.42, tibia 0.69 mm. The tibia's size still varies (0.975-1.021): for 163, started at
+  knee region femur 0.42, tibia 0.69 mm (the profile then fixed *before* each joint round; refining each
+  round's result instead, the default since, one pass: femur 2.57 1.19 0.47 0.33 1.67 (1.24), tibia 0.37 0.25
+  1.92 0.93 0.85 (0.86), knee region 0.49 / 0.43 mm). The tibia's size still varies (0.975-1.021): for 163, started at
   the truth with the profile fixed there the tibia stays at 1.0 mm at a lower cost than the result's 2.7 mm
   (a search problem again) but neither a restart from the seeds' scaled mean nor mode 0 +/- 0.5 SD (poses
   kept) reaches it.
@@ -436,13 +438,18 @@ class ReconstructionOptions:
         (:class:`recon.register.RegistrationOptions`). Measured (single plane, subject 26, 60 frames,
         the joint stage started at the true shape and poses): with the constant the femur walks to
         2.45 mm (tibia 0.71 mm), with the profile it stays at 0.96 mm (tibia 0.29 mm): the constant
-        biases the cost. Table 1 (5 held-out subjects, 60 frames, whole-bone RMS, knee region in
-        brackets), biplane: femur 0.95 (0.24) -> 0.68 (0.19) mm, tibia 0.68 (0.33) -> 0.47 (0.22) mm
-        (subject 198's femur 2.07 -> 0.23 mm; the cost at the result halves); single plane with the
-        sweep: femur 1.04 (0.51) -> 1.25 (0.48) mm, tibia 2.42 (0.87) -> 1.29 (0.58) mm against the
-        constant without the sweep. Fixing the offsets *before* each round instead (from the
-        first pass's mean-shape poses) gave biplane femur 3.04 mm on subject 198: the offsets must
-        be predicted where the bone is. It costs 1.5-2x the joint stage's time.
+        biases the cost. ``fluorokin bench shape --parts table1`` (5 held-out subjects, 60 frames;
+        whole-bone RMS, knee region in brackets), against the constant without the sweep: biplane
+        femur 0.95 (0.24) -> 0.84 (0.22) mm, tibia 0.68 (0.33) -> 0.51 (0.24) mm; single plane with
+        the sweep femur 1.04 (0.51) -> 1.24 (0.49) mm, tibia 2.42 (0.87) -> 0.86 (0.43) mm (with two
+        passes per round 0.80 / 0.49 biplane, 1.06 / 0.83 single plane, at 195 s for 120 frames). The
+        cost at the result about halves (biplane subject 26: 0.0068 -> 0.0046). Single subjects
+        are sensitive: biplane 198's femur came out 0.23 mm in one run and 1.44 mm in the bench
+        with the same options. Fixing the offsets *before* each round instead (from the first
+        pass's mean-shape poses) gave biplane femur 3.04 mm on 198: the offsets must be predicted
+        where the bone is. It costs 1.5-2x the joint stage's time. ``edge_offset_rounds`` 1 (default):
+        a second pass lowered the cost by < 1 % (biplane 26: 0.00467 -> 0.00464) and took the
+        120-frame single-plane run from 158 to 195 s (target 180 s).
     """
 
     strategy: str = "joint"
@@ -470,7 +477,7 @@ class ReconstructionOptions:
     depth_anchor_weight: float = 1e-3
     neighbour_sweep: bool | None = None
     edge_offset_model: str = "profile"  # every reconstruction is of bone (attenuated edges)
-    edge_offset_rounds: int = 2
+    edge_offset_rounds: int = 1
 
     def __post_init__(self):
         if self.strategy not in STRATEGIES:

@@ -35,7 +35,32 @@ Caveat: the population's subjects are 10-mode PCA reconstructions, so linear PCA
 components rebuilds held-out subjects almost exactly (what remains is the rigid
 alignment's residue); the component sweep is the informative part.
 
-Measured Table 1 with the edge offset calibrated, outline-only contours, the per-frame prior (6e-3
+Measured Table 1, current defaults (profile edge offsets refining each joint round, single-plane
+neighbour sweep and depth anchors; ``fluorokin bench shape --parts table1 --subjects 5 --frames 60
+--views 1`` and ``... --views 2 --track-frames 0`` side by side, one thread each, on the 2 cores:
+times are upper bounds). Whole-bone RMS / knee-region RMS (the paper's region: 120 mm from the joint)
+--------------------------------------------------------------------------------------------
+Calibration as below (subject 282). Subjects 26/147/163/198/230.
+
+* Single plane: femur 2.57/1.19/0.47/0.33/1.67 mm (1.24 ± 0.92; knee region 0.49 ± 0.27), tibia
+  0.37/0.25/1.92/0.93/0.85 mm (0.86 ± 0.66; knee region 0.43 ± 0.21). Target 1.0 mm: knee region met
+  (both bones); whole bone tibia met, femur MISSED by 0.24 mm (26's femur is 2.3 % small, 230's 1 %: the
+  cost is biased there, see recon.reconstruct). 112-170 s per run. With ``edge_offset_rounds=2`` (the
+  120-frame run then took 195 s): femur 1.98/1.09/0.49/0.29/1.45 (1.06), tibia 0.40/0.26/1.87/0.64/1.00
+  (0.83), knee region 0.44 / 0.41 mm.
+* 120-frame two-bone single-plane run (subject 26): 168 s with the biplane rows running on the other core,
+  158 s alone (a run calibrated on subject 147 instead; target 180 s met); femur 2.94 / tibia 0.49 mm (knee region 1.07 / 0.34 mm). Of the 168 s:
+  tracking 61, joint stage 93 (its neighbour sweep 34, profile offsets 6), final posing 11.
+* Biplane: femur 0.19/0.64/0.35/1.60/1.41 mm (0.84 ± 0.63; knee region 0.22 ± 0.14), tibia
+  0.18/0.62/0.72/0.36/0.69 mm (0.51 ± 0.23; knee region 0.24 ± 0.07). Target 0.8 mm: knee region met;
+  whole bone tibia met, femur MISSED by 0.04 mm. 198 and 230 keep a femur 1 % off in size (1.011, 0.991)
+  with the knee region right (0.37, 0.33 mm): the shaft beyond the images follows the shape modes.
+  171-231 s per run. With ``edge_offset_rounds=2``: femur 0.15/0.63/0.30/1.44/1.48 (0.80), tibia
+  0.18/0.63/0.63/0.28/0.73 (0.49).
+* The whole bone is the stricter measure: the paper's CT (its models and its Table 1) covers the knee
+  region only, our bones are whole (femur 282-436 mm here) and a 640x480 knee view sees ~200 mm of them.
+
+Before (constant edge offset, no sweep), with the edge offset calibrated, outline-only contours, the per-frame prior (6e-3
 one view, 6e-5 two), the shape truncations per view count and the single-plane depth anchors
 (``fluorokin bench shape --parts table1 --subjects 5 --frames 60 --views 1`` and the biplane rows of a
 ``--views 1,2`` run made before the single-plane prior and truncations changed -- biplane defaults are
