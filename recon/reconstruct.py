@@ -924,7 +924,6 @@ class _Driver:
         opts = self.o.tracking_options()
         poses = {f: dict(p) for f, p in poses.items()}
         costs = {f: self.frame_total(z, f, poses[f], tau) for f in frames}
-        moved = 0
         # starts: each bone alone from the neighbour's pose (the other keeps its own: femur and tibia
         # move differently between frames), then both
         swaps = [[n] for n in self.names] + ([list(self.names)] if len(self.names) > 1 else [])
@@ -944,9 +943,7 @@ class _Driver:
                         best = (c, per)
                 if best is not None and best[0] < costs[f] * (1.0 - 1e-3):
                     costs[f], poses[f] = best
-                    moved += 1
         self.timings["sweep"] = self.timings.get("sweep", 0.0) + time.perf_counter() - t
-        self.swept = getattr(self, "swept", 0) + moved
         return poses
 
     # -- the frames not in the shape stage ----------------------------------------------------

@@ -31,7 +31,7 @@ from .shape_data import apply_transform, similarity_transform, surface_rms
 from .surface_distance import closest_points_on_triangles, point_to_surface
 
 __all__ = ["surface_rms", "p2s_stats", "signed_distance_map", "rigid_superimpose", "best_fit",
-           "evaluate_surface", "knee_region", "knee_region_rms", "KNEE_END", "PAPER_KNEE_EXTENT_MM"]
+           "evaluate_surface", "superimposed_rms", "knee_region", "knee_region_rms", "KNEE_END", "PAPER_KNEE_EXTENT_MM"]
 
 #: the end of each bone at the knee (model frames are anatomical: +y superior)
 KNEE_END = {"femur": "distal", "tibia": "proximal", "fibula": "proximal"}
@@ -103,6 +103,16 @@ def knee_region(true_vertices, bone: str, extent_mm: float = PAPER_KNEE_EXTENT_M
     return above_joint <= float(extent_mm)
 
 
+def superimposed_rms(vertices, true_vertices, mask=None) -> float:
+    """Eq. 19 after rigid superimposition (size kept) of corresponding vertices, optionally only those in
+    ``mask`` (both the fit and the RMS)."""
+    v = np.asarray(vertices, float).reshape(-1, 3)
+    t = np.asarray(true_vertices, float).reshape(-1, 3)
+    if mask is not None:
+        v, t = v[np.asarray(mask, bool)], t[np.asarray(mask, bool)]
+    return surface_rms(apply_transform(similarity_transform(v, t, scaling=False), v), t)
+
+
 def knee_region_rms(vertices, true_vertices, bone: str, extent_mm: float = PAPER_KNEE_EXTENT_MM,
                     superior=(0.0, 1.0, 0.0)) -> tuple[float, int]:
     """``(rms_mm, n)``: Eq. 19 over the :func:`knee_region` vertices of the truth after rigid superimposition of
@@ -114,8 +124,7 @@ def knee_region_rms(vertices, true_vertices, bone: str, extent_mm: float = PAPER
     m = knee_region(t, bone, extent_mm, superior)
     if m.sum() < 3:
         raise ValueError(f"the knee region of {bone} ({extent_mm} mm) holds {int(m.sum())} vertices")
-    aligned = apply_transform(similarity_transform(v[m], t[m], scaling=False), v[m])
-    return surface_rms(aligned, t[m]), int(m.sum())
+    return superimposed_rms(v, t, m), int(m.sum())
 
 
 def rigid_superimpose(vertices, true_vertices, true_faces, iterations: int = 50, tol_mm: float = 1e-6):

@@ -574,18 +574,16 @@ def _lsd(study, bones, models, views, init):
 # The command
 # ---------------------------------------------------------------------------------------------
 def _evaluation(rec_vertices, true_mesh, mean_vertices, bone: str) -> dict:
-    from recon.shape_data import apply_transform, similarity_transform, surface_rms
-    from recon.shape_metrics import KNEE_END, PAPER_KNEE_EXTENT_MM, knee_region_rms, p2s_stats
+    from recon.shape_data import apply_transform, similarity_transform
+    from recon.shape_metrics import KNEE_END, PAPER_KNEE_EXTENT_MM, knee_region_rms, p2s_stats, superimposed_rms
 
     t = true_mesh.vertices
     if len(rec_vertices) != len(t):
         return {"note": f"true mesh has {len(t)} vertices, the reconstruction {len(rec_vertices)}"}
-    m = similarity_transform(rec_vertices, t)
-    aligned = apply_transform(m, rec_vertices)
-    mm = similarity_transform(mean_vertices, t)
+    aligned = apply_transform(similarity_transform(rec_vertices, t), rec_vertices)
     p2s = p2s_stats(aligned, t, true_mesh.faces)
     size = (lambda v: float(np.sqrt(np.mean(np.sum((v - v.mean(axis=0)) ** 2, axis=1)))))
-    out = {"rms_mm": surface_rms(aligned, t), "mean_shape_rms_mm": surface_rms(apply_transform(mm, mean_vertices), t),
+    out = {"rms_mm": superimposed_rms(rec_vertices, t), "mean_shape_rms_mm": superimposed_rms(mean_vertices, t),
            "size_ratio": size(np.asarray(rec_vertices, float)) / size(np.asarray(t, float)),
            "p2s_mm": {k: float(v) for k, v in p2s.items() if np.isscalar(v)},
            "note": "eq. 19 over corresponding vertices after rigid superimposition (size kept); size_ratio: centroid "

@@ -73,6 +73,17 @@ def random_pose(rng) -> Pose:
     return Pose.from_jt_euler312(*(rng.normal(size=3) * 20), *(rng.uniform(-60, 60, size=3)))
 
 
+def analyst_start(pose: Pose, rng, mm: float = 2.0, deg: float = 2.0) -> Pose:
+    """``pose`` moved as an analyst's start would be: a random rotation and translation in the model frame with
+    ``deg`` / ``mm`` RMS magnitude (each axis normal with ``/ sqrt(3)`` of it)."""
+    from scipy.spatial.transform import Rotation
+
+    d = np.eye(4)
+    d[:3, :3] = Rotation.from_rotvec(np.radians(deg) * rng.normal(size=3) / np.sqrt(3)).as_matrix()
+    d[:3, 3] = rng.normal(size=3) * mm / np.sqrt(3)
+    return Pose(pose.matrix @ d)
+
+
 def tree_snapshot(folder: Path) -> dict:
     """{relative path: (size, mtime_ns)} of every file (to check that nothing was written)."""
     return {str(p.relative_to(folder)): (p.stat().st_size, p.stat().st_mtime_ns)

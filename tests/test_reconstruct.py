@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from recon.mesh import SurfaceMesh
+from _study_helpers import analyst_start
 from recon.pose import Pose
 from recon.progress import Cancelled, CancelToken, ProgressLog
 from recon.reconstruct import (
@@ -95,10 +96,7 @@ def sequence(tmp_path_factory, population):
     for f, poses in true_poses.items():
         init[f] = {}
         for b, p in poses.items():
-            d = np.eye(4)
-            d[:3, :3] = Rotation.from_rotvec(np.radians(2.0) * rng.normal(size=3) / np.sqrt(3)).as_matrix()
-            d[:3, 3] = rng.normal(size=3) * 2.0 / np.sqrt(3)
-            init[f][b] = Pose(p.matrix @ d)
+            init[f][b] = analyst_start(p, rng)
     return {"models": models, "views": views, "init": init, "true": true, "true_poses": true_poses, "cams": cams}
 
 

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from _study_helpers import analyst_start
 from recon.pose import Pose
 from recon.reconstruct import ReconstructionOptions, reconstruct_sequence
 
@@ -44,10 +45,7 @@ def still_knee(tmp_path_factory, population):
     for f in range(3):
         init[f] = {}
         for b, p in true.items():
-            d = np.eye(4)
-            d[:3, :3] = Rotation.from_rotvec(np.radians(2.0) * rng.normal(size=3) / np.sqrt(3)).as_matrix()
-            d[:3, 3] = rng.normal(size=3) * 2.0 / np.sqrt(3)
-            init[f][b] = Pose(p.matrix @ d)
+            init[f][b] = analyst_start(p, rng)
     # frame 1: the tibia turned half a turn about its long axis (a minimum of its own in one view)
     flip = np.eye(4)
     flip[:3, :3] = Rotation.from_rotvec([0.0, 0.0, np.pi]).as_matrix()
